@@ -119,6 +119,25 @@ def _process_batch(
   return p, n, global_batch_size // n
 
 
+def _per_process_tokens(num_tokens: int, process_count: int) -> int:
+  """Tokens each process reads: the list is cut to a multiple of `process_count`."""
+  return (num_tokens - num_tokens % process_count) // process_count
+
+
+def steps_per_epoch(
+  num_tokens: int, global_batch_size: int, process_count: int | None = None
+) -> int:
+  """Training batches per epoch of a cache of `num_tokens` (what `train_dataset` yields).
+
+  Args:
+    num_tokens: tokens in the training feature cache.
+    global_batch_size: B over all processes.
+    process_count: processes (default `jax.process_count()`).
+  """
+  _, n, per_process = _process_batch(global_batch_size, 0, process_count)
+  return _per_process_tokens(num_tokens, n) // per_process
+
+
 def _source(
   cache: FeatureCache, indices: np.ndarray, fields: tuple[str, ...], with_valid: bool
 ) -> _CacheSource:
@@ -162,8 +181,8 @@ def train_dataset(
     `token` (B,) str.
   """
   p, n = _process(process_index, process_count)
-  usable = len(cache) - len(cache) % n
-  per_process = usable // n
+  per_process = _per_process_tokens(len(cache), n)
+  usable = per_process * n
   if per_process < batch_size:
     raise ValueError(
       f"feature cache {cache.cache_dir} has {len(cache)} tokens: {per_process} per process, "

@@ -330,9 +330,7 @@ class _CacheTrainData:
   def __init__(self, cache, config, sharding, global_batch: int):
     from drivefuture_jax.data import pipeline
 
-    n = jax.process_count()
-    per_process = (len(cache) - len(cache) % n) // n
-    self.steps_per_epoch = per_process // (global_batch // n)
+    self.steps_per_epoch = pipeline.steps_per_epoch(len(cache), global_batch)
     self._it = pipeline.train_iterator(
       cache,
       global_batch_size=global_batch,

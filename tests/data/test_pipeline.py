@@ -64,6 +64,7 @@ def test_shuffle_is_seeded_and_reshuffled_each_epoch(cache):
   assert run == _tokens(P.train_iterator(cache, global_batch_size=2, seed=3, num_epochs=3))
   assert run != _tokens(P.train_iterator(cache, global_batch_size=2, seed=4, num_epochs=3))
   assert len(run) == 3 * (len(cache) // 2)  # 7 tokens: 3 batches per epoch, the 7th dropped
+  assert P.steps_per_epoch(len(cache), 2, process_count=1) == 3
   epochs = [sum(run[3 * e : 3 * e + 3], []) for e in range(3)]
   for tokens in epochs:
     assert len(set(tokens)) == 6 and set(tokens) <= set(cache.tokens)
@@ -111,6 +112,8 @@ def test_processes_read_disjoint_shards(cache):
   ]
   # 7 tokens cut to 6: 3 per process, batches of 2 / 2 processes = 1.
   assert len(shards[0]) == len(shards[1]) == 3 and not set(shards[0]) & set(shards[1])
+  assert P.steps_per_epoch(len(cache), 2, process_count=2) == 3  # batches each process reads
+  assert P.steps_per_epoch(len(cache), 4, process_count=2) == 1
   evals = [
     list(P.eval_dataset(cache, batch_size=2, process_index=p, process_count=2)) for p in range(2)
   ]
