@@ -1,7 +1,9 @@
 """Benchmark of the PDM scorer: scoring 100 proposals of one scene and building one cache.
 
 Scenes are synthetic straight roads with a few agents and a red light. Run:
-`python bench/scorer.py [--repeats N]`; the last line reads
+`python bench/scorer.py [--repeats N]`; it prints
+`reactive: <ms> ms per 100 proposals` (the reactive IDM traffic of two-stage scoring, about 20
+simulated vehicles) and then, as the last line,
 `scorer: <ms> ms per 100 proposals, <ms> ms per scene cache`.
 
 `--reference [REV]` also times the scorer as of git revision REV (default: the last revision
@@ -73,6 +75,29 @@ def measure(repeats: int) -> tuple[float, float]:
   return score_ms, build_ms
 
 
+def measure_reactive(repeats: int) -> float:
+  """ms per 100 proposals of `reactive.simulate` (the traffic alone) on the benchmark scenes."""
+  from drivefuture_jax.metrics.pdm import builder, reactive, scorer, toy_scene
+
+  rng = np.random.default_rng(1)
+  caches = [
+    builder.build_metric_cache(
+      toy_scene.straight_road_inputs(agents=_agents(rng), token=f"{i:016x}")
+    )
+    for i in range(repeats)
+  ]
+  t = np.arange(1, 9) * 0.5
+  speeds = rng.uniform(0, 14, 100)
+  lat = rng.uniform(-3, 4, 100)
+  poses = np.stack([speeds[:, None] * t, lat[:, None] * np.minimum(t, 1.0), np.zeros((100, 8))], -1)
+  states = [scorer.simulate_poses(c, poses) for c in caches]
+  reactive.simulate(caches[0], states[0])  # warm-up
+  t0 = time.perf_counter()
+  for c, s in zip(caches, states, strict=True):
+    reactive.simulate(c, s)
+  return (time.perf_counter() - t0) / len(caches) * 1e3
+
+
 def _run_worker(source: Path, repeats: int) -> tuple[float, float]:
   """Runs `measure` in a fresh interpreter that imports `drivefuture_jax` from `source`."""
   env = dict(os.environ, PYTHONPATH=str(source))
@@ -116,6 +141,7 @@ def main():
     print(score_ms, build_ms)
     return
   if args.reference is None:
+    print(f"reactive: {measure_reactive(args.repeats):.1f} ms per 100 proposals")
     print(RESULT.format(*measure(args.repeats)))
     return
   with tempfile.TemporaryDirectory() as tmp:

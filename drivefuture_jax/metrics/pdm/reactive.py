@@ -1,18 +1,56 @@
 """Reactive IDM traffic of NAVSIM's two-stage scoring (`NavsimIDMTrafficAgents`).
 
-Vehicles present at t = 0 are snapped to the baseline path of their starting lane (the lane, or
-inside an intersection the lane connector, that holds their centre with the closest heading) and
-follow it with nuPlan's IDM (`IDMPolicy`, forward Euler, exponent 4), behind the nearest object
-whose geometry meets the path ahead: the simulated ego (whose box NAVSIM centres on the rear
-axle), or another IDM vehicle (its box extended by speed x headway along its path). Without a
-leader the end of the path acts as a stopped one. Vehicles that cannot be snapped are replayed
-standing still at their t = 0 pose when parked off the lanes or far from a baseline, else
-dropped; non-vehicles are replayed from the log. Step 0 is the logged frame.
+What follows nuPlan / NAVSIM exactly (file that decides each rule in brackets):
 
-The map work (which lane, its path, its speed limit) happens once in `idm_arrays` at cache build
-time; `simulate` is array code over R ego rollouts and A agents with one loop over the steps.
+- Start (`navsim_idm_agents_builder.build_idm_agents_on_map_rails`, nuPlan
+  `idm_agents_builder.get_starting_segment`): each vehicle present at t = 0, in the cache's agent
+  order, takes the lanes holding its centre (or, inside an intersection only, the lane connectors
+  holding it) and among them the one whose nearest baseline pose has the smallest unwrapped heading
+  difference. The nearest pose is the baseline point nearest to the centre with the heading towards
+  the point 0.5 m further on (backwards at the very end; `NuPlanPolylineMapObject`). Vehicles more
+  than `idm_snap_threshold` from it, or whose snapped box touches the true ego footprint or an
+  earlier snapped vehicle, are not simulated. The speed is |v| of the log, the target speed the
+  lane's speed limit or 10 m/s, the progress the arc length of the centre's projection.
+- Path (`idm.utils.create_path_from_se2`): the baseline vertices without repeated points and
+  without the last vertex (that function zips against the n - 1 progress differences). Poses at a
+  progress interpolate x, y and heading linearly (`InterpolatedPath`), at the progress clamped to
+  the path.
+- Step k = 1 ... T - 1 (`NavsimIDMAgentManager.propagate_agents`): the ego occupancy is the box of
+  simulated state k - 1 centred on its rear axle (`build_ego_state_from_simulated_ego_states`);
+  vehicles whose clamped pose is more than `radius` from that point leave for good. Then the
+  vehicles move ONE BY ONE in order, each seeing the footprints and speeds already updated by
+  earlier vehicles in this step: the candidates are the occupancy geometries meeting its path to
+  go (from its clamped progress to the end, or the last segment when at the end;
+  `trim_path_up_to_progress`) buffered by width / 2 with flat caps; the leader is the one nearest
+  in Euclidean polygon distance to the vehicle's own occupancy geometry
+  (`STRTreeOccupancyMap.get_nearest_entry_to`), its speed projected on the heading difference
+  (ego: |rear-axle velocity| and rear-axle heading), with `length_rear` 0. Without one the lead
+  distance is the progress left to the path end (unclamped) and `length_rear` half the length.
+  Forward Euler IDM (`IDMPolicy.solve_forward_euler_idm_policy`, exponent 4, acceleration clipped,
+  speed floored at 0). The vehicle's occupancy becomes its projected footprint: its box united with
+  its path from progress - length / 2 to progress + length / 2 + speed x headway (both clamped;
+  `trim_path`, the last segment when both clamp to the end) buffered by width / 2 with flat caps
+  (`IDMAgent.projected_footprint`). Before their first update vehicles occupy their snapped boxes.
+- Output (`NavsimIDMAgents.get_observation`): the boxes of the remaining vehicles, velocity
+  speed x path heading, plus the t = 0 boxes of vehicles that are parked (|v| < 0.1 and outside
+  lanes and intersections) or farther than the snap threshold from their lane, unless they touch
+  a simulated box of that step. Other vehicles vanish after t = 0; non-vehicles replay the log.
+  Without traffic lights in NAVSIM's metric cache no route extension and no stop lines occur.
 
-Shapes: R ego rollouts, T = 41 steps, A agents, M path vertices, K sample points per object.
+Geometry is exact arrays of oriented rectangles: a box, or a path segment clipped to a progress
+range and widened by width / 2. Intersections are separating-axis tests (touching counts) and
+distances the exact rectangle-rectangle distances. Remaining approximations: the round joins GEOS
+adds on the outer side of path bends are left out of buffers (exact for straight paths; at a bend
+of angle a the missing wedge has radius width / 2 and angle a), buffers use the path simplified
+to within `GEOMETRY_TOLERANCE` (GEOS itself simplifies buffer input lines by 1 % of the buffer
+distance), NAVSIM's 1e-5 polygon simplification is left out, and equally distant leaders are
+resolved towards the lowest agent index, then the ego (the occupancy map's insertion order).
+
+The map work happens once in `idm_arrays` at cache build time; `simulate` is array code over R
+ego rollouts, with loops over the steps and the vehicles.
+
+Shapes: R ego rollouts, T = 41 steps, A agents, N simulated vehicles, M path vertices, S segments,
+P = 1 + S occupancy pieces (box, then path segments).
 """
 
 from __future__ import annotations
@@ -27,7 +65,9 @@ from drivefuture_jax.metrics.pdm.simulation import PACIFICA
 MODE_REPLAY = 0  # not a vehicle: log replay
 MODE_IDM = 1  # vehicle on a baseline path
 MODE_OFF_PATH = 2  # vehicle without a path (replayed standing or dropped)
-MAX_PATH_VERTICES = 64
+GEOMETRY_TOLERANCE = 0.01  # m, path simplification of the buffered corridors and footprints
+HEADING_LOOKAHEAD = 0.5  # m, `NuPlanPolylineMapObject` distance_for_heading_estimation
+_EPS = 1e-9
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -46,31 +86,56 @@ class ReactiveConfig:
   dt: float = 0.1
 
 
-def _resample(path: np.ndarray) -> np.ndarray:
-  """(M, 3) poses -> at most MAX_PATH_VERTICES poses, uniform in arc length."""
-  seg = np.linalg.norm(np.diff(path[:, :2], axis=0), axis=-1)
-  if len(path) <= MAX_PATH_VERTICES:
-    return path
-  cum = np.concatenate([[0.0], np.cumsum(seg)])
-  s = np.linspace(0.0, cum[-1], MAX_PATH_VERTICES)
-  x = np.interp(s, cum, path[:, 0])
-  y = np.interp(s, cum, path[:, 1])
-  d = np.diff(np.stack([x, y], -1), axis=0)
-  h = np.arctan2(d[:, 1], d[:, 0])
-  return np.stack([x, y, np.concatenate([h, h[-1:]])], -1)
+def _arc(xy: np.ndarray) -> np.ndarray:
+  return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=-1))])
 
 
-def _project_one(path: np.ndarray, xy: np.ndarray):
-  """Arc length, nearest point, segment heading and distance of a point on a path (M, 3)."""
-  a, b = path[:-1, :2], path[1:, :2]
+def _interp_xy(xy: np.ndarray, cum: np.ndarray, s: float) -> np.ndarray:
+  s = min(max(s, 0.0), cum[-1])
+  return np.array([np.interp(s, cum, xy[:, 0]), np.interp(s, cum, xy[:, 1])])
+
+
+def nearest_pose(line: np.ndarray, point: np.ndarray) -> tuple[float, np.ndarray, float, float]:
+  """Projection of a point on a polyline as nuPlan's baseline `get_nearest_pose_from_position`.
+
+  Args:
+    line: (M, 2) vertices; point: (2,).
+
+  Returns:
+    arc length, nearest point (2,), heading towards the point 0.5 m further on, distance.
+  """
+  a, b = line[:-1], line[1:]
   ab = b - a
-  l2 = np.maximum((ab**2).sum(-1), 1e-12)
-  t = np.clip(((xy - a) * ab).sum(-1) / l2, 0.0, 1.0)
+  l2 = (ab**2).sum(-1)
+  t = np.clip(((point - a) * ab).sum(-1) / np.maximum(l2, 1e-300), 0.0, 1.0)
+  t = np.where(l2 > 0, t, 0.0)
   q = a + t[:, None] * ab
-  d = np.linalg.norm(q - xy, axis=-1)
+  d = np.linalg.norm(q - point, axis=-1)
   i = int(np.argmin(d))
-  cum = np.concatenate([[0.0], np.cumsum(np.sqrt(l2))])
-  return cum[i] + t[i] * np.sqrt(l2[i]), q[i], path[i, 2], d[i]
+  cum = _arc(line)
+  s = float(cum[i] + t[i] * np.sqrt(l2[i]))
+  p1 = _interp_xy(line, cum, s)
+  p2 = _interp_xy(line, cum, s + HEADING_LOOKAHEAD)
+  if np.array_equal(p1, p2):
+    p0 = _interp_xy(line, cum, s - HEADING_LOOKAHEAD)
+    h = np.arctan2(p1[1] - p0[1], p1[0] - p0[0])
+  else:
+    h = np.arctan2(p2[1] - p1[1], p2[0] - p1[0])
+  return s, p1, float(h), float(d[i])
+
+
+def idm_path(baseline: np.ndarray) -> np.ndarray:
+  """nuPlan's IDM path of a baseline (M, 3): repeated points and the last vertex dropped.
+
+  Baselines of two vertices (which NAVSIM cannot turn into a path) are kept whole.
+  """
+  base = np.asarray(baseline, dtype=np.float64)
+  if len(base) < 3:
+    return base
+  diff = np.diff(_arc(base[:, :2]))
+  keep = ~np.isclose(diff, 0.0)
+  out = base[:-1][keep]
+  return out if len(out) >= 2 else base
 
 
 def idm_arrays(
@@ -96,9 +161,9 @@ def idm_arrays(
     lane_paths: lane id -> (M, 3) baseline path; speed_limits: lane id -> m/s or None.
 
   Returns:
-    dict of idm_mode (A,) int8, idm_path (A, M, 3), idm_path_length (A,), idm_progress (A,),
-    idm_speed (A,), idm_target_velocity (A,), idm_box (A, 5) snapped boxes, idm_parked (A,)
-    bool (replayed standing when not simulated).
+    dict of idm_mode (A,) int8, idm_path (A, M, 3) (padded with the last vertex),
+    idm_path_length (A,), idm_progress (A,), idm_speed (A,), idm_target_velocity (A,),
+    idm_box (A, 5) snapped boxes, idm_parked (A,) bool (replayed standing when not simulated).
   """
   import shapely
 
@@ -106,7 +171,6 @@ def idm_arrays(
 
   a = boxes0.shape[0]
   mode = np.where(is_vehicle, MODE_OFF_PATH, MODE_REPLAY).astype(np.int8)
-  paths = np.zeros((a, 2, 3))
   path_list = [None] * a
   length = np.zeros(a)
   progress = np.zeros(a)
@@ -114,44 +178,70 @@ def idm_arrays(
   target = np.full(a, config.target_velocity)
   snapped = np.array(boxes0, dtype=np.float64, copy=True)
   parked = np.zeros(a, dtype=bool)
-  occupied = [ego_coords(ego_state[None])[0, :4]]
-  lane_polys = [(p.id, p.kind, p.polygon) for p in lanes if p.id in lane_paths]
+  todo = np.flatnonzero(present0 & is_vehicle)
+  if len(todo) == 0:
+    return _pack(mode, path_list, length, progress, speed, target, snapped, parked)
+  lane_rows = [p for p in lanes if p.id in lane_paths]
+  xs, ys = boxes0[todo, 0], boxes0[todo, 1]
+  # One vectorised point-in-polygon matrix per layer instead of per-vehicle predicate loops.
+  if lane_rows:
+    polys = np.asarray([p.polygon for p in lane_rows], dtype=object)
+    holds = shapely.intersects_xy(polys[:, None], xs[None], ys[None])  # (L, V)
+  else:
+    holds = np.zeros((0, len(todo)), dtype=bool)
+  is_lane = np.array([p.kind == "lane" for p in lane_rows], dtype=bool)
+  if intersections:
+    inter = np.asarray(intersections, dtype=object)
+    in_inter = shapely.intersects_xy(inter[:, None], xs[None], ys[None]).any(0)
+  else:
+    in_inter = np.zeros(len(todo), dtype=bool)
+  ego_box = ego_coords(ego_state[None])[0, :4]
+  occupied = np.empty((len(todo) + 1, 4, 2))
+  occupied[0] = ego_box
+  n_occ = 1
   ego_speed = float(np.hypot(ego_state[3], ego_state[4]))
-  for i in np.flatnonzero(present0 & is_vehicle):
-    pt = shapely.Point(boxes0[i, :2])
-    v = float(np.hypot(*velocity0[i])) if np.all(np.isfinite(velocity0[i])) else ego_speed
-    in_lane = [lid for lid, kind, poly in lane_polys if kind == "lane" and poly.intersects(pt)]
-    in_inter = any(poly.intersects(pt) for poly in intersections)
-    if in_lane:
-      cand = in_lane
-    elif in_inter:
-      cand = [lid for lid, kind, poly in lane_polys if kind != "lane" and poly.intersects(pt)]
+  for col, i in enumerate(todo):
+    raw = float(np.hypot(*velocity0[i]))
+    stationary = bool(raw < config.parked_speed)  # NaN velocities are not stationary
+    v = raw if np.all(np.isfinite(velocity0[i])) else ego_speed
+    in_lane = holds[:, col] & is_lane
+    if in_lane.any():
+      cand = np.flatnonzero(in_lane)
+    elif in_inter[col]:
+      cand = np.flatnonzero(holds[:, col] & ~is_lane)
     else:
-      cand = []
-    in_lane_layer = bool(in_lane) or in_inter
-    if not cand:
-      parked[i] = v < config.parked_speed and not in_lane_layer
+      cand = np.zeros(0, dtype=int)
+    in_lane_layer = bool(in_lane.any() or in_inter[col])
+    if len(cand) == 0:
+      parked[i] = stationary and not in_lane_layer
       continue
-    proj = [_project_one(lane_paths[c], boxes0[i, :2]) for c in cand]
+    proj = [nearest_pose(lane_paths[lane_rows[c].id][:, :2], boxes0[i, :2]) for c in cand]
     k = int(np.argmin([abs(p[2] - boxes0[i, 2]) for p in proj]))
     s, q, h, dev = proj[k]
-    parked[i] = (v < config.parked_speed and not in_lane_layer) or dev > config.idm_snap_threshold
     if dev > config.idm_snap_threshold:
+      parked[i] = True
       continue
     box = np.array([q[0], q[1], h, boxes0[i, 3], boxes0[i, 4]])
     corners = geometry.box_corners(*box)
-    if any(bool(geometry.boxes_intersect(corners, o)) for o in occupied):
+    if geometry.boxes_intersect(corners[None], occupied[:n_occ]).any():
       continue
-    occupied.append(corners)
-    path = _resample(np.asarray(lane_paths[cand[k]], dtype=np.float64))
+    occupied[n_occ] = corners
+    n_occ += 1
+    lid = lane_rows[cand[k]].id
+    path = idm_path(lane_paths[lid])
     path_list[i] = path
     mode[i] = MODE_IDM
-    length[i] = float(np.linalg.norm(np.diff(path[:, :2], axis=0), axis=-1).sum())
-    progress[i] = _project_one(path, boxes0[i, :2])[0]
+    length[i] = float(_arc(path[:, :2])[-1])
+    progress[i] = s
     snapped[i] = box
     speed[i] = v
-    limit = speed_limits.get(cand[k])
+    limit = speed_limits.get(lid)
     target[i] = limit if limit else config.target_velocity
+  return _pack(mode, path_list, length, progress, speed, target, snapped, parked)
+
+
+def _pack(mode, path_list, length, progress, speed, target, snapped, parked):
+  a = len(mode)
   m = max([len(p) for p in path_list if p is not None], default=2)
   paths = np.zeros((a, m, 3))
   for i, p in enumerate(path_list):
@@ -176,47 +266,192 @@ def _pose_at(paths, cum, s):
   idx = np.clip((cum[None] <= s[..., None]).sum(-1) - 1, 0, m - 2)  # (R, A)
   ai = np.broadcast_to(np.arange(paths.shape[0]), idx.shape)
   c0 = cum[ai, idx]
-  seg = np.maximum(cum[ai, idx + 1] - c0, 1e-9)
+  seg = np.maximum(cum[ai, idx + 1] - c0, 1e-12)
   w = np.clip((s - c0) / seg, 0.0, 1.0)
   p0, p1 = paths[ai, idx], paths[ai, idx + 1]
   xy = p0[..., :2] + w[..., None] * (p1[..., :2] - p0[..., :2])
+  # InterpolatedPath interpolates the unwrapped heading, i.e. the short way between vertices.
   dh = (p1[..., 2] - p0[..., 2] + np.pi) % (2 * np.pi) - np.pi
   return np.concatenate([xy, (p0[..., 2] + w * dh)[..., None]], -1)
 
 
-def _project(paths, cum, pts, chunk_elements: int = 4_000_000):
-  """Arc length and distance of points (R, A, N, 2) on each agent's path (A, M, 3): (R, A, N)."""
-  a = paths[None, :, None, :-1, :2]  # (1, A, 1, M-1, 2)
-  ab = paths[None, :, None, 1:, :2] - a
-  l2 = np.maximum((ab**2).sum(-1), 1e-12)
-  seg = np.sqrt(l2)
-  c0 = cum[None, :, None, :-1]
-  per_row = max(1, int(np.prod(pts.shape[1:-1])) * paths.shape[1])
-  step = max(1, chunk_elements // per_row)
-  s_out = np.empty(pts.shape[:-1])
-  d_out = np.empty(pts.shape[:-1])
-  for lo in range(0, pts.shape[0], step):
-    rel = pts[lo : lo + step, ..., None, :] - a  # (r, A, N, M-1, 2)
-    t = np.clip((rel * ab).sum(-1) / l2, 0.0, 1.0)
-    d2 = ((rel - t[..., None] * ab) ** 2).sum(-1)
-    k = np.argmin(d2, axis=-1)[..., None]
-    d_out[lo : lo + step] = np.sqrt(np.take_along_axis(d2, k, -1)[..., 0])
-    tk = np.take_along_axis(t, k, -1)[..., 0]
-    sk = np.take_along_axis(np.broadcast_to(seg, t.shape), k, -1)[..., 0]
-    s_out[lo : lo + step] = (
-      np.take_along_axis(np.broadcast_to(c0, t.shape), k, -1)[..., 0] + tk * sk
-    )
-  return s_out, d_out
+def _simplify(xy: np.ndarray, tol: float) -> np.ndarray:
+  """Indices of the Douglas-Peucker simplification of a polyline (M, 2) to within tol."""
+  keep = np.zeros(len(xy), dtype=bool)
+  keep[[0, -1]] = True
+  stack = [(0, len(xy) - 1)]
+  while stack:
+    i, j = stack.pop()
+    if j <= i + 1:
+      continue
+    a, b = xy[i], xy[j]
+    ab = b - a
+    pts = xy[i + 1 : j]
+    l2 = float(ab @ ab)
+    t = np.clip(((pts - a) @ ab) / l2, 0.0, 1.0) if l2 > 0 else np.zeros(len(pts))
+    d = np.linalg.norm(pts - (a + t[:, None] * ab), axis=-1)
+    k = int(np.argmax(d))
+    if d[k] > tol:
+      keep[i + 1 + k] = True
+      stack += [(i, i + 1 + k), (i + 1 + k, j)]
+  return np.flatnonzero(keep)
 
 
-def _sample_points(boxes, front=None):
-  """Corner, edge-midpoint and centre samples of boxes (..., 5) -> (..., K, 2)."""
-  c = geometry.box_corners(*np.moveaxis(boxes, -1, 0))  # (..., 4, 2)
-  mid = 0.5 * (c + np.roll(c, -1, axis=-2))
-  pts = [c, mid, boxes[..., None, :2]]
-  if front is not None:
-    pts.append(front)
-  return np.concatenate(pts, axis=-2)
+@dataclasses.dataclass(frozen=True)
+class _Segments:
+  """Buffer segments of the vehicles' paths (N, S): endpoints, direction, progress range."""
+
+  a: np.ndarray  # (N, S, 2)
+  ab: np.ndarray  # (N, S, 2)
+  u: np.ndarray  # (N, S, 2) unit direction
+  lo: np.ndarray  # (N, S) progress of the segment start on the IDM path (inf when padding)
+  hi: np.ndarray  # (N, S)
+  count: np.ndarray  # (N,)
+  first_hi: np.ndarray  # (N,) progress of the path's second vertex
+  last_lo: np.ndarray  # (N,) progress of the path's second-last vertex
+
+
+def _segments(paths: np.ndarray, cum: np.ndarray) -> _Segments:
+  n, m = paths.shape[:2]
+  rows = []
+  first_hi, last_lo = np.zeros(n), np.zeros(n)
+  for j in range(n):
+    nv = int(np.searchsorted(cum[j], cum[j, -1], side="left")) + 1  # drop the padding
+    xy = paths[j, :nv, :2]
+    first_hi[j], last_lo[j] = cum[j, 1], cum[j, nv - 2]
+    rows.append((xy, cum[j, :nv], _simplify(xy, GEOMETRY_TOLERANCE)))
+  s = max(len(k) - 1 for _, _, k in rows)
+  a = np.zeros((n, s, 2))
+  ab = np.zeros((n, s, 2))
+  lo = np.full((n, s), np.inf)
+  hi = np.full((n, s), np.inf)
+  count = np.zeros(n, dtype=int)
+  for j, (xy, c, k) in enumerate(rows):
+    count[j] = len(k) - 1
+    a[j, : count[j]] = xy[k[:-1]]
+    ab[j, : count[j]] = xy[k[1:]] - xy[k[:-1]]
+    lo[j, : count[j]] = c[k[:-1]]
+    hi[j, : count[j]] = c[k[1:]]
+  norm = np.linalg.norm(ab, axis=-1, keepdims=True)
+  u = np.where(norm > 0, ab / np.maximum(norm, 1e-300), [1.0, 0.0])
+  return _Segments(a, ab, u, lo, hi, count, first_hi, last_lo)
+
+
+def _clip_rects(seg: _Segments, rows, lo, hi, half_width):
+  """Path segments of vehicles `rows` clipped to progress [lo, hi] (R, J), widened.
+
+  Returns:
+    rects (R, J, S, 6) as (cx, cy, ux, uy, half length, half width), on (R, J, S).
+  """
+  s_lo, s_hi = seg.lo[rows], seg.hi[rows]  # (J, S)
+  a_lo = np.maximum(lo[..., None], s_lo)
+  a_hi = np.minimum(hi[..., None], s_hi)
+  on = a_hi > a_lo
+  finite = np.isfinite(s_lo)
+  base = np.where(finite, s_lo, 0.0)
+  span = np.maximum(np.where(finite, np.where(finite, s_hi, 1.0) - base, 1.0), 1e-300)
+  f0 = np.where(on, (np.where(on, a_lo, 0.0) - base) / span, 0.0)
+  f1 = np.where(on, (np.where(on, a_hi, 0.0) - base) / span, 0.0)
+  ab = seg.ab[rows]
+  centre = seg.a[rows] + 0.5 * (f0 + f1)[..., None] * ab
+  half = 0.5 * (f1 - f0) * np.linalg.norm(ab, axis=-1)
+  u = np.broadcast_to(seg.u[rows], centre.shape)
+  hw = np.broadcast_to(half_width[..., None], half.shape)
+  return np.concatenate([centre, u, half[..., None], hw[..., None]], -1), on
+
+
+def _box_rect(box):
+  """(..., 5) boxes -> (..., 6) rectangles."""
+  return np.concatenate(
+    [
+      box[..., :2],
+      np.cos(box[..., 2:3]),
+      np.sin(box[..., 2:3]),
+      box[..., 3:4] / 2,
+      box[..., 4:5] / 2,
+    ],
+    -1,
+  )
+
+
+def _frame(p, q):
+  """q's centre and axes in p's frame: along, across, cos and sin of the heading difference."""
+  dx, dy = q[..., 0] - p[..., 0], q[..., 1] - p[..., 1]
+  pux, puy, qux, quy = p[..., 2], p[..., 3], q[..., 2], q[..., 3]
+  return dx * pux + dy * puy, dy * pux - dx * puy, pux * qux + puy * quy, pux * quy - puy * qux
+
+
+def _rects_intersect(p, q):
+  """Separating-axis test of rectangles (..., 6); touching rectangles intersect."""
+  lon, lat, c, s = _frame(p, q)
+  ac, as_ = np.abs(c), np.abs(s)
+  phl, phw, qhl, qhw = p[..., 4], p[..., 5], q[..., 4], q[..., 5]
+  # p's axes, then q's (the centre offset rotated by the heading difference).
+  ok = np.abs(lon) <= phl + qhl * ac + qhw * as_ + _EPS
+  ok &= np.abs(lat) <= phw + qhl * as_ + qhw * ac + _EPS
+  ok &= np.abs(lon * c + lat * s) <= qhl + phl * ac + phw * as_ + _EPS
+  ok &= np.abs(lat * c - lon * s) <= qhw + phl * as_ + phw * ac + _EPS
+  return ok
+
+
+def _corner_distance(lon, lat, c, s, phl, phw, qhl, qhw):
+  """Smallest distance of q's corners to rectangle p, in p's frame."""
+  best = None
+  for sl, sw in ((1.0, 1.0), (1.0, -1.0), (-1.0, 1.0), (-1.0, -1.0)):
+    x = lon + sl * qhl * c - sw * qhw * s
+    y = lat + sl * qhl * s + sw * qhw * c
+    d = np.hypot(np.maximum(np.abs(x) - phl, 0.0), np.maximum(np.abs(y) - phw, 0.0))
+    best = d if best is None else np.minimum(best, d)
+  return best
+
+
+def _rects_distance(p, q):
+  """Euclidean distance of rectangles (..., 6) (0 when they intersect).
+
+  Disjoint convex polygons are nearest at a vertex of one of them, so the distance is the
+  smallest corner-to-rectangle distance either way.
+  """
+  lon, lat, c, s = _frame(p, q)
+  phl, phw, qhl, qhw = p[..., 4], p[..., 5], q[..., 4], q[..., 5]
+  d = np.minimum(
+    _corner_distance(lon, lat, c, s, phl, phw, qhl, qhw),
+    _corner_distance(lon * c + lat * s, lat * c - lon * s, c, -s, qhl, qhw, phl, phw),
+  )
+  return np.where(_rects_intersect(p, q), 0.0, d)
+
+
+def _candidates(seg: _Segments, reach: np.ndarray, width: np.ndarray, box0: np.ndarray):
+  """Static lists of the vehicles whose occupancy can ever meet a vehicle's corridor."""
+  n = len(reach)
+  out = []
+  for i in range(n):
+    ci = seg.count[i]
+    a_i, b_i = seg.a[i, :ci], seg.a[i, :ci] + seg.ab[i, :ci]
+    near = []
+    for j in range(n):
+      if j == i:
+        continue
+      cj = seg.count[j]
+      pts = np.concatenate([seg.a[j, :cj], seg.a[j, :cj] + seg.ab[j, :cj], box0[j : j + 1, :2]])
+      d_pts = _points_to_polyline(pts, a_i, b_i).min()
+      d_rev = _points_to_polyline(
+        np.concatenate([a_i, b_i]), seg.a[j, :cj], seg.a[j, :cj] + seg.ab[j, :cj]
+      ).min()
+      crossing = geometry.segments_intersect(
+        a_i[:, None], b_i[:, None], seg.a[j, None, :cj], (seg.a[j, :cj] + seg.ab[j, :cj])[None]
+      ).any()
+      gap = 0.0 if crossing else min(d_pts, d_rev)
+      if gap <= width[i] / 2 + reach[j] + 1e-6:
+        near.append(j)
+    out.append(np.asarray(near, dtype=int))
+  return out
+
+
+def _points_to_polyline(pts, a, b):
+  ab = b - a
+  l2 = np.maximum((ab**2).sum(-1), 1e-300)
+  t = np.clip(((pts[:, None] - a[None]) * ab[None]).sum(-1) / l2, 0.0, 1.0)
+  return np.linalg.norm(pts[:, None] - (a[None] + t[..., None] * ab[None]), axis=-1).min(-1)
 
 
 def simulate(cache, ego_states: np.ndarray, config: ReactiveConfig = ReactiveConfig()):
@@ -247,110 +482,113 @@ def simulate(cache, ego_states: np.ndarray, config: ReactiveConfig = ReactiveCon
   vehicle = mode != MODE_REPLAY
   valid[:, 1:, vehicle] = False
   idm = np.flatnonzero(mode == MODE_IDM)
-  parked = np.flatnonzero(cache.idm_parked & vehicle & raw_valid[0])
-  if len(idm) == 0 and len(parked) == 0:
-    return boxes, vel, valid
+  parked = np.flatnonzero(cache.idm_parked & vehicle & raw_valid[0] & (mode != MODE_IDM))
   box0 = cache.agent_boxes[0]
   if len(idm) == 0:
-    boxes[:, 1:, parked] = box0[parked]
-    vel[:, 1:, parked] = cache.agent_velocity[0, parked]
-    valid[:, 1:, parked] = True
+    if len(parked):
+      boxes[:, 1:, parked] = box0[parked]
+      vel[:, 1:, parked] = cache.agent_velocity[0, parked]
+      valid[:, 1:, parked] = True
     return boxes, vel, valid
   c = config
+  n = len(idm)
   paths = cache.idm_path[idm]
-  cum = np.concatenate(
-    [
-      np.zeros((len(idm), 1)),
-      np.cumsum(np.linalg.norm(np.diff(paths[..., :2], axis=1), axis=-1), 1),
-    ],
-    1,
-  )
-  end = cache.idm_path_length[idm]
+  cum = np.stack([_arc(p[:, :2]) for p in paths])
+  end = cum[:, -1]
   length = cache.idm_box[idm, 3]
   width = cache.idm_box[idm, 4]
-  n = len(idm)
+  half_w = width / 2
+  seg = _segments(paths, cum)
+  # Farthest any point of a vehicle's occupancy gets from its path: box corners or the buffer.
+  reach = np.maximum(np.hypot(length / 2, width / 2), width / 2)
+  cand = _candidates(seg, reach, width, cache.idm_box[idm])
   prog = np.broadcast_to(cache.idm_progress[idm], (r, n)).copy()
   v = np.broadcast_to(cache.idm_speed[idm], (r, n)).copy()
   target = cache.idm_target_velocity[idm]
   active = np.ones((r, n), dtype=bool)
   approach = 2.0 * np.sqrt(c.accel_max * c.decel_max)
-  own_box = np.broadcast_to(cache.idm_box[idm], (r, n, 5)).copy()
-  # Own occupancy front: the snapped box at first, then the box extended by v * headway.
-  own_front = np.broadcast_to(np.minimum(cache.idm_progress[idm] + length / 2, end), (r, n)).copy()
-  other_pts = _sample_points(own_box)  # (R, N, K, 2) occupancy samples of every IDM vehicle
-  other_v = v.copy()
-  other_h = own_box[..., 2].copy()
-  eye = np.eye(n, dtype=bool)
+  pose = _pose_at(paths, cum, np.minimum(prog, end))  # to_se2 of every vehicle
+  # Occupancy pieces: slot n is the ego; piece 0 the box, pieces 1.. the buffered path segments.
+  n_seg = seg.lo.shape[1]
+  occ = np.zeros((r, n + 1, 1 + n_seg, 6))
+  occ_on = np.zeros((r, n + 1, 1 + n_seg), dtype=bool)
+  occ[:, :n, 0] = _box_rect(cache.idm_box[idm])
+  occ_on[:, :n, 0] = True
+  occ_on[:, n, 0] = True
+  ego_dims = np.broadcast_to([PACIFICA.length, PACIFICA.width], (r, 2))
+  rows = np.arange(r)
   for step in range(1, t):
     ego = ego_states[:, step - 1]
     # NAVSIM builds this ego footprint with the rear axle as the box centre.
-    ego_box = np.concatenate(
-      [ego[:, :3], np.broadcast_to([PACIFICA.length, PACIFICA.width], (r, 2))], -1
-    )
-    pose = _pose_at(paths, cum, np.clip(prog, 0.0, end))
+    occ[:, n, 0] = _box_rect(np.concatenate([ego[:, :3], ego_dims], -1))
     far = np.hypot(pose[..., 0] - ego[:, None, 0], pose[..., 1] - ego[:, None, 1]) > c.radius
     active &= ~far
-    bounded = np.clip(prog, 0.0, end)
-    # Ego samples on every path: in the corridor ahead when within half a width and ahead.
-    ego_pts = np.broadcast_to(_sample_points(ego_box)[:, None], (r, n, 9, 2))
-    s_e, d_e = _project(paths, cum, ego_pts)
-    inside = (d_e <= width[None, :, None] / 2 + 1e-9) & (s_e >= bounded[..., None])
-    gap_e = np.where(inside, s_e, np.inf).min(-1) - own_front
+    occ_on[:, :n] &= active[..., None]
     ego_speed = np.hypot(ego[:, 3], ego[:, 4])
-    v_e = ego_speed[:, None] * np.cos(ego[:, None, 2] - pose[..., 2])
-    # Other IDM vehicles' occupancy samples on every path: (R, N_i, N_j, K).
-    k = other_pts.shape[2]
-    pts = np.broadcast_to(other_pts[:, None], (r, n, n, k, 2)).reshape(r, n, n * k, 2)
-    s_o, d_o = _project(paths, cum, pts)
-    s_o, d_o = s_o.reshape(r, n, n, k), d_o.reshape(r, n, n, k)
-    inside = (d_o <= width[None, :, None, None] / 2 + 1e-9) & (s_o >= bounded[..., None, None])
-    inside &= active[:, None, :, None] & ~eye[None, :, :, None]
-    gap_o = np.where(inside, s_o, np.inf).min(-1) - own_front[..., None]  # (R, N, N)
-    j = np.argmin(gap_o, axis=-1)
-    gap_j = np.take_along_axis(gap_o, j[..., None], -1)[..., 0]
-    v_j = np.take_along_axis(other_v, j, -1) * np.cos(
-      np.take_along_axis(other_h, j, -1) - pose[..., 2]
-    )
-    use_ego = gap_e <= gap_j
-    gap = np.where(use_ego, gap_e, gap_j)
-    lead_v = np.where(use_ego, v_e, v_j)
-    has_lead = np.isfinite(gap)
-    rel = np.where(has_lead, np.maximum(gap, 0.0), end - prog)
-    lead_v = np.where(has_lead, lead_v, 0.0)
-    rear = np.where(has_lead, 0.0, length / 2)
-    s_star = c.min_gap_to_lead_agent + v * c.headway_time + v * (v - lead_v) / approach
-    s_alpha = np.maximum(rel - rear, c.min_gap_to_lead_agent)
-    acc = c.accel_max * (1.0 - (v / target) ** c.exponent - (s_star / s_alpha) ** 2)
-    acc = np.clip(acc, -c.decel_max, c.accel_max)
-    new_prog = prog + c.dt * v
-    new_v = np.maximum(v + c.dt * acc, 0.0)
-    prog = np.where(active, new_prog, prog)
-    v = np.where(active, new_v, v)
-    bounded = np.clip(prog, 0.0, end)
-    pose = _pose_at(paths, cum, bounded)
+    for i in range(n):
+      live = active[:, i]
+      if not live.any():
+        continue
+      slots = np.append(cand[i], n)
+      bounded = np.minimum(prog[:, i], end[i])
+      at_end = bounded >= end[i]
+      lo = np.where(at_end, seg.last_lo[i], bounded)
+      corridor, cor_on = _clip_rects(seg, [i], lo[:, None], np.full((r, 1), end[i]), half_w[[i]])
+      corridor, cor_on = corridor[:, 0], cor_on[:, 0]  # (R, S, 6)
+      other, other_on = occ[:, slots], occ_on[:, slots]  # (R, J, P, 6)
+      meet = _rects_intersect(corridor[:, None, :, None], other[:, :, None])
+      hit = (meet & cor_on[:, None, :, None] & other_on[:, :, None]).any((-1, -2))  # (R, J)
+      dist = np.full(hit.shape, np.inf)
+      hr, hj = np.nonzero(hit)
+      if len(hr):
+        own, own_on = occ[hr, i], occ_on[hr, i]  # (H, P, 6)
+        d = _rects_distance(own[:, :, None], other[hr, hj][:, None])
+        ok = own_on[:, :, None] & other_on[hr, hj][:, None]
+        dist[hr, hj] = np.where(ok, d, np.inf).min((-1, -2))
+      has_lead = hit.any(-1)
+      jj = np.argmin(dist, axis=-1)
+      lead_slot = slots[jj]
+      is_ego = lead_slot == n
+      js = np.minimum(lead_slot, n - 1)
+      head = pose[:, i, 2]
+      lead_speed = np.where(is_ego, ego_speed, v[rows, js])
+      lead_head = np.where(is_ego, ego[:, 2], pose[rows, js, 2])
+      lead_v = np.where(has_lead, lead_speed * np.cos(lead_head - head), 0.0)
+      gap = np.where(has_lead, dist[rows, jj], end[i] - prog[:, i])
+      rear = np.where(has_lead, 0.0, length[i] / 2)
+      vi = v[:, i]
+      s_star = c.min_gap_to_lead_agent + vi * c.headway_time + vi * (vi - lead_v) / approach
+      s_alpha = np.maximum(gap - rear, c.min_gap_to_lead_agent)
+      acc = c.accel_max * (1.0 - (vi / target[i]) ** c.exponent - (s_star / s_alpha) ** 2)
+      acc = np.clip(acc, -c.decel_max, c.accel_max)
+      prog[:, i] = np.where(live, prog[:, i] + c.dt * vi, prog[:, i])
+      v[:, i] = np.where(live, np.maximum(vi + c.dt * acc, 0.0), vi)
+      pose[:, i] = _pose_at(paths[[i]], cum[[i]], np.minimum(prog[:, [i]], end[i]))[:, 0]
+      # Projected footprint: the box and the buffered path up to speed x headway ahead.
+      f_lo = np.clip(prog[:, i] - length[i] / 2, 0.0, end[i])
+      f_hi = np.clip(prog[:, i] + length[i] / 2 + v[:, i] * c.headway_time, 0.0, end[i])
+      same = f_hi <= f_lo
+      f_lo, f_hi = (
+        np.where(same & (f_lo > 0), seg.last_lo[i], np.where(same, 0.0, f_lo)),
+        np.where(same & (f_lo > 0), end[i], np.where(same, seg.first_hi[i], f_hi)),
+      )
+      rects, rects_on = _clip_rects(seg, [i], f_lo[:, None], f_hi[:, None], half_w[[i]])
+      occ[:, i, 0] = _box_rect(
+        np.concatenate([pose[:, i], np.broadcast_to([length[i], width[i]], (r, 2))], -1)
+      )
+      occ[:, i, 1:] = rects[:, 0]
+      occ_on[:, i, 0] = live
+      occ_on[:, i, 1:] = rects_on[:, 0] & live[:, None]
     cur = np.concatenate([pose, np.broadcast_to(np.stack([length, width], -1), (r, n, 2))], -1)
-    # Projected footprints: the box plus the path up to v * headway ahead of its front.
-    own_front = np.minimum(bounded + length / 2 + v * c.headway_time, end)
-    tip = _pose_at(paths, cum, own_front)
-    nrm = np.stack([-np.sin(tip[..., 2]), np.cos(tip[..., 2])], -1) * (width[..., None] / 2)
-    front = np.stack([tip[..., :2] + nrm, tip[..., :2] - nrm, tip[..., :2]], -2)
-    other_pts = _sample_points(cur, front)
-    other_v = v.copy()
-    other_h = pose[..., 2]
     boxes[:, step][:, idm] = cur
     vel[:, step][:, idm] = v[..., None] * np.stack([np.cos(pose[..., 2]), np.sin(pose[..., 2])], -1)
     valid[:, step][:, idm] = active
     if len(parked):
-      # Standing vehicles are added where they do not overlap an active IDM vehicle.
+      # Standing vehicles are added where they do not touch a simulated vehicle.
       pc = geometry.box_corners(*np.moveaxis(box0[parked], -1, 0))  # (Q, 4, 2)
       ac = geometry.box_corners(*np.moveaxis(cur, -1, 0))  # (R, N, 4, 2)
       hit = geometry.boxes_intersect(pc[None, :, None], ac[:, None]) & active[:, None]
-      is_idm = np.isin(parked, idm)
-      idm_pos = np.searchsorted(idm, parked)
-      still = np.zeros((r, len(parked)), dtype=bool)
-      if is_idm.any():
-        still[:, is_idm] = active[:, idm_pos[is_idm]]
-      show = ~hit.any(-1) & ~still
+      show = ~hit.any(-1)
       boxes[:, step][:, parked] = np.where(show[..., None], box0[parked], boxes[:, step][:, parked])
       vel[:, step][:, parked] = np.where(
         show[..., None], cache.agent_velocity[0, parked], vel[:, step][:, parked]
