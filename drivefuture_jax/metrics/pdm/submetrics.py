@@ -16,7 +16,11 @@ import numpy as np
 from scipy.signal import savgol_filter
 
 from drivefuture_jax.metrics.pdm import geometry
-from drivefuture_jax.metrics.pdm.metric_cache import INTERSECTION_KIND, NUM_AGENT_CLASSES
+from drivefuture_jax.metrics.pdm.metric_cache import (
+  DRIVABLE_KINDS,
+  INTERSECTION_KIND,
+  NUM_AGENT_CLASSES,
+)
 from drivefuture_jax.metrics.pdm.simulation import PACIFICA, StateIndex, VehicleParameters
 
 STOPPED_SPEED_COLLISION = 5e-2
@@ -38,6 +42,13 @@ def ego_coords(states: np.ndarray, vehicle: VehicleParameters = PACIFICA) -> np.
   cy = states[..., 1] + vehicle.rear_axle_to_center * np.sin(h)
   corners = geometry.box_corners(cx, cy, h, vehicle.length, vehicle.width)
   return np.concatenate([corners, np.stack([cx, cy], -1)[..., None, :]], axis=-2)
+
+
+# Drivable-area layers of NAVSIM's `_calculate_ego_area` (ROADBLOCK, INTERSECTION, DRIVABLE_AREA,
+# CARPARK_AREA).
+DRIVABLE_AREA_KINDS = [
+  DRIVABLE_KINDS.index(k) for k in ("roadblock", "intersection", "carpark", "drivable_area")
+]
 
 
 def ego_areas(coords: np.ndarray, states: np.ndarray, cache) -> dict[str, np.ndarray]:
@@ -63,8 +74,12 @@ def ego_areas(coords: np.ndarray, states: np.ndarray, cache) -> dict[str, np.nda
   touched = np.bitwise_count(c0 | c1 | c2 | c3).sum(-1)
   holds_all = ((c0 & c1 & c2 & c3) != 0).any(-1)
   multiple = (touched > 1) & ~holds_all
-  # A corner is drivable when any lane or drivable polygon holds it.
-  corner_ok = (lane[..., :4, :] != 0).any(-1) | (drv[..., :4, :] != 0).any(-1)
+  # A corner is drivable when a ROADBLOCK, INTERSECTION, DRIVABLE_AREA or CARPARK_AREA polygon
+  # holds it. Lanes do not count, and NAVSIM's drivable map holds no roadblock-connector
+  # polygons (only their lane connectors), so a corner in a connector outside any intersection is
+  # off-road.
+  is_area = geometry.polygon_mask(np.isin(cache.drivable_kind, DRIVABLE_AREA_KINDS))
+  corner_ok = ((drv[..., :4, :] & is_area) != 0).any(-1)
   non_drivable = ~corner_ok.all(-1)
   on_route = geometry.polygon_mask(np.asarray(cache.lane_on_route, dtype=bool))
   oncoming = ~((lane[..., 4, :] & on_route) != 0).any(-1)
@@ -539,8 +554,9 @@ def _acceleration(states, coordinate, window=8, center=False, vehicle=PACIFICA):
   return np.round(_savgol(a, min(window, n), 2), 8)
 
 
-def _jerk(states, coordinate, dt, window=15):
-  a = _acceleration(states, coordinate)
+def _jerk(states, coordinate, dt, window=15, center=False):
+  # v2 differentiates the same (centre-shifted for "x") acceleration its acceleration check uses.
+  a = _acceleration(states, coordinate, center=center)
   return np.round(_savgol(a, window, 2, 1, dt), 8)
 
 
@@ -552,22 +568,36 @@ def _within(x, lo, hi):
   return np.all((x > lo) & (x < hi), axis=-1)
 
 
-def is_comfortable(states: np.ndarray, *, center_acceleration: bool, dt: float = 0.1):
+def is_comfortable(
+  states: np.ndarray,
+  *,
+  center_acceleration: bool,
+  dt: float = 0.1,
+  full_windows: bool | None = None,
+):
   """The six nuPlan comfort checks, all steps strictly within bounds.
 
   Args:
     states: (P, T, 11) states at uniform `dt` spacing.
     center_acceleration: lon/lat acceleration at the box centre (v2) or rear axle (v1).
+    full_windows: filter the lon/lat accelerations and both jerks with a window as long as the
+      sequence, as NAVSIM v1.1's checks do (`window_length=n_time`); False uses v2's defaults
+      (8 for accelerations, 15 for jerks), which follow short braking that a full-length
+      window smooths away. None: the version implied by `center_acceleration`.
 
   Returns:
     (P,) bool.
   """
   n = states.shape[-2]
+  if full_windows is None:
+    full_windows = not center_acceleration
+  acc_window, jerk_window = (n, n) if full_windows else (8, 15)
   b = COMFORT_BOUNDS
-  ok = _within(_acceleration(states, "x", window=n, center=center_acceleration), *b["lon_accel"])
-  ok &= _within(_acceleration(states, "y", window=n, center=center_acceleration), *b["lat_accel"])
-  ok &= _within(_jerk(states, "magnitude", dt, window=n), *b["jerk"])
-  ok &= _within(_jerk(states, "x", dt, window=n), *b["lon_jerk"])
+  center = center_acceleration
+  ok = _within(_acceleration(states, "x", window=acc_window, center=center), *b["lon_accel"])
+  ok &= _within(_acceleration(states, "y", window=acc_window, center=center), *b["lat_accel"])
+  ok &= _within(_jerk(states, "magnitude", dt, window=jerk_window), *b["jerk"])
+  ok &= _within(_jerk(states, "x", dt, window=jerk_window, center=center), *b["lon_jerk"])
   ok &= _within(_yaw_rate(states, dt, deriv=2, poly=3), *b["yaw_accel"])
   ok &= _within(_yaw_rate(states, dt), *b["yaw_rate"])
   return ok
