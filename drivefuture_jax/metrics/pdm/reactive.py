@@ -47,7 +47,9 @@ distance), NAVSIM's 1e-5 polygon simplification is left out, and equally distant
 resolved towards the lowest agent index, then the ego (the occupancy map's insertion order).
 
 The map work happens once in `idm_arrays` at cache build time; `simulate` is array code over R
-ego rollouts, with loops over the steps and the vehicles.
+ego rollouts, with loops over the steps and the vehicles (in order, as NAVSIM). Each vehicle tests
+only the ego and the vehicles whose paths ever come within reach of its corridor (a static list),
+and computes polygon distances only for the geometries that meet its corridor.
 
 Shapes: R ego rollouts, T = 41 steps, A agents, N simulated vehicles, M path vertices, S segments,
 P = 1 + S occupancy pieces (box, then path segments).
@@ -441,7 +443,8 @@ def _candidates(seg: _Segments, reach: np.ndarray, width: np.ndarray, box0: np.n
         a_i[:, None], b_i[:, None], seg.a[j, None, :cj], (seg.a[j, :cj] + seg.ab[j, :cj])[None]
       ).any()
       gap = 0.0 if crossing else min(d_pts, d_rev)
-      if gap <= width[i] / 2 + reach[j] + 1e-6:
+      # Margin: boxes sit on the unsimplified path, within the tolerance of these segments.
+      if gap <= width[i] / 2 + reach[j] + 2 * GEOMETRY_TOLERANCE:
         near.append(j)
     out.append(np.asarray(near, dtype=int))
   return out
