@@ -37,6 +37,7 @@ ONCOMING = dict(x=60.0, y=3.5, heading=np.pi, vx=-8.0, track_id="onc", name="veh
 BEHIND = dict(x=-10.0, y=0.0, vx=12.0, track_id="rear", name="vehicle")
 SLOW_AHEAD = dict(x=15.0, y=0.0, vx=4.0, track_id="slow", name="vehicle")
 OVERTAKER = dict(x=-14.0, y=3.2, vx=14.0, track_id="overtaker", name="vehicle")
+CROSSING = dict(x=9.0, y=-5.0, heading=np.pi / 2, vy=2.0, track_id="cross", name="vehicle")
 PEDESTRIAN = dict(x=30.0, y=-3.0, vy=1.5, length=0.6, width=0.6, track_id="ped", name="pedestrian")
 
 
@@ -50,6 +51,17 @@ def _with_roadblock_connector(inputs):
   return dataclasses.replace(inputs, map_polygons=inputs.map_polygons + extra)
 
 
+def _standing_when_first_seen(inputs):
+  # The crossing car's logged velocity reads 0 in the current frame although it then moves:
+  # NAVSIM classifies its collisions with the first object seen (a stopped track), not with
+  # the speed at the contact.
+  frames = list(inputs.agents)
+  frames[inputs.current] = dataclasses.replace(
+    frames[inputs.current], velocity=np.zeros_like(frames[inputs.current].velocity)
+  )
+  return dataclasses.replace(inputs, agents=frames)
+
+
 SCENES = {
   "clean": dict(),
   "stopped_car_red_light": dict(agents=[STOPPED_CAR], red_light_x=(28, 36)),
@@ -59,6 +71,7 @@ SCENES = {
   # Standing ego queued behind a stopped car: PDM-Closed barely moves, EP is not normalised.
   "queue": dict(speed=0.0, agents=[dict(STOPPED_CAR, x=9.0)]),
   "roadblock_connector": dict(),
+  "crossing_first_seen_standing": dict(agents=[CROSSING]),
   # The logged human drives in the oncoming lane next to a stopped car: the filter fires.
   "human_oncoming": dict(
     agents=[STOPPED_CAR],
@@ -74,6 +87,8 @@ def _cache(name: str, version: str):
   inputs = toy_scene.straight_road_inputs(**SCENES[name])
   if name == "roadblock_connector":
     inputs = _with_roadblock_connector(inputs)
+  if name == "crossing_first_seen_standing":
+    inputs = _standing_when_first_seen(inputs)
   return builder.build_metric_cache(inputs, version=version, radius=70.0)
 
 

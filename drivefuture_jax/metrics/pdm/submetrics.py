@@ -207,6 +207,24 @@ def _first_contact(hit_p, hit_a, order, num_agents):
   return np.flatnonzero(order == first[key])
 
 
+def first_seen_speed(velocity: np.ndarray, valid: np.ndarray) -> np.ndarray:
+  """Speed of each agent at the first step it is present.
+
+  NAVSIM classifies a collision with the object `PDMObservation.unique_objects` keeps for the
+  track, the first one seen over the horizon, so a car that was moving when first seen counts
+  as moving even if it has stopped at the contact (and the other way round).
+
+  Args:
+    velocity: (..., T, A, 2); valid: (..., T, A).
+
+  Returns:
+    (..., A) speeds (0 where the agent is never present).
+  """
+  first = np.argmax(valid, axis=-2)[..., None, :, None]  # (..., 1, A, 1)
+  v0 = np.take_along_axis(velocity, first, axis=-3)[..., 0, :, :]
+  return np.where(valid.any(-2), np.hypot(v0[..., 0], v0[..., 1]), 0.0)
+
+
 def no_at_fault_collision(states, coords, areas, cache, vehicle=PACIFICA, traffic=None):
   """NC per proposal: 0 (agent at fault), 0.5 (static object at fault) or 1.
 
@@ -240,7 +258,7 @@ def no_at_fault_collision(states, coords, areas, cache, vehicle=PACIFICA, traffi
   st = states[ip, it]
   ego_speed = np.hypot(st[:, StateIndex.VELOCITY_X], st[:, StateIndex.VELOCITY_Y])
   is_agent = cache.agent_class[ia] < NUM_AGENT_CLASSES
-  track_speed = np.linalg.norm(cache.agent_velocity[it, ia], axis=-1)
+  track_speed = first_seen_speed(cache.agent_velocity[:t], valid)[ia]
   track_stopped = ~is_agent | (track_speed <= STOPPED_SPEED_COLLISION)
   angle = _relative_angle(st[:, :2], st[:, StateIndex.HEADING], boxes[it, ia, :2])
   behind = angle > BEHIND_ANGLE
@@ -280,7 +298,7 @@ def _nc_per_row(states, coords, areas, cache, vehicle, traffic):
   st = states[ip, it]
   ego_speed = np.hypot(st[:, StateIndex.VELOCITY_X], st[:, StateIndex.VELOCITY_Y])
   is_agent = cache.agent_class[ia] < NUM_AGENT_CLASSES
-  track_speed = np.linalg.norm(velocity[ip, it, ia], axis=-1)
+  track_speed = first_seen_speed(velocity, valid)[ip, ia]
   track_stopped = ~is_agent | (track_speed <= STOPPED_SPEED_COLLISION)
   angle = _relative_angle(st[:, :2], st[:, StateIndex.HEADING], box[:, :2])
   behind = angle > BEHIND_ANGLE
