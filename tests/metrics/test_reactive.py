@@ -13,6 +13,7 @@ from drivefuture_jax.data.synthetic import generate
 from drivefuture_jax.metrics.pdm import builder, evaluate, geometry, reactive, scorer, toy_scene
 from drivefuture_jax.metrics.pdm.simulation import PACIFICA
 from drivefuture_jax.metrics.pdm.toy_scene import constant_velocity_poses as cv
+from tests.metrics.reactive_reference import idm_speed, sequential_numpy, shapely_reference
 
 REACTIVE = scorer.ScorerConfig(traffic="reactive_idm")
 
@@ -179,13 +180,6 @@ def _states(x, y, heading, speed, r=1, t=41):
   return s
 
 
-def _idm_speed(v, gap, lead_v, rear, target=10.0):
-  s_star = C.min_gap_to_lead_agent + v * C.headway_time + v * (v - lead_v) / (2 * np.sqrt(2.0))
-  s_alpha = max(gap - rear, C.min_gap_to_lead_agent)
-  acc = C.accel_max * (1 - (v / target) ** 4 - (s_star / s_alpha) ** 2)
-  return max(v + C.dt * float(np.clip(acc, -C.decel_max, C.accel_max)), 0.0)
-
-
 def test_later_vehicle_sees_the_updated_footprint_of_an_earlier_one():
   # Oncoming lane (heading pi, y = 3.5): the leader (agent 0) moves first within each step.
   agents = [
@@ -197,13 +191,13 @@ def test_later_vehicle_sees_the_updated_footprint_of_an_earlier_one():
   length = cache.idm_box[0, 3]
   _, vel, _ = reactive.simulate(cache, _states(0.0, 0.0, 0.0, 0.0))
   lead_prog, end = cache.idm_progress[0], cache.idm_path_length[0]
-  v_lead = _idm_speed(5.0, end - lead_prog, 0.0, length / 2)
+  v_lead = idm_speed(5.0, end - lead_prog, 0.0, length / 2)
   # The follower's own geometry is its snapped box; the leader's is its new projected footprint,
   # whose rear is the leader's box rear after its move (polygon distance along the lane).
   gap_seq = (62.0 - length / 2) - (40.0 - C.dt * 5.0 + length / 2)
   gap_sim = (62.0 - length / 2) - (40.0 + length / 2)
-  seq = _idm_speed(6.0, gap_seq, v_lead, 0.0)
-  sim = _idm_speed(6.0, gap_sim, 5.0, 0.0)
+  seq = idm_speed(6.0, gap_seq, v_lead, 0.0)
+  sim = idm_speed(6.0, gap_sim, 5.0, 0.0)
   got = np.hypot(*vel[0, 1, 1])
   np.testing.assert_allclose(got, seq, atol=1e-9)
   assert abs(seq - sim) > 1e-4
@@ -222,14 +216,14 @@ def test_ego_cutting_in_leads_by_polygon_distance():
   box = geometry.box_corners(5.0, 1.6, -0.4, PACIFICA.length, PACIFICA.width)
   gap = car.distance(shapely.Polygon(box))
   assert tuple(cache.idm_box[0, 3:]) == (4.5, 2.0)
-  expected = _idm_speed(4.0, gap, 3.0 * np.cos(-0.4), 0.0)
+  expected = idm_speed(4.0, gap, 3.0 * np.cos(-0.4), 0.0)
   assert 3.8 < expected < 4.1  # not clipped, so the gap decides
   np.testing.assert_allclose(np.hypot(*vel[0, 1, 0]), expected, atol=1e-9)
   # Moved off the lane the ego no longer meets the corridor: free road.
   _, free, _ = reactive.simulate(cache, _states(5.0, 6.0, -0.4, 3.0))
   end = cache.idm_path_length[0] - cache.idm_progress[0]
-  np.testing.assert_allclose(np.hypot(*free[0, 1, 0]), _idm_speed(4.0, end, 0.0, 2.25))
-  assert abs(expected - _idm_speed(4.0, end, 0.0, 2.25)) > 1e-3
+  np.testing.assert_allclose(np.hypot(*free[0, 1, 0]), idm_speed(4.0, end, 0.0, 2.25))
+  assert abs(expected - idm_speed(4.0, end, 0.0, 2.25)) > 1e-3
 
 
 def test_vehicles_beyond_the_radius_leave_for_good():
@@ -254,85 +248,45 @@ def test_parked_vehicle_off_the_lanes_stands_still():
   np.testing.assert_array_equal(boxes[0, :, 0], np.broadcast_to(cache.agent_boxes[0, 0], (41, 5)))
 
 
-def _reference(cache, ego_states):
-  """NAVSIM's reactive traffic with shapely, one rollout and one vehicle at a time (no joins)."""
-  import shapely
-  from shapely.geometry import LineString, Polygon
-
-  idm = [int(i) for i in np.flatnonzero(cache.idm_mode == reactive.MODE_IDM)]
-  paths = {i: cache.idm_path[i] for i in idm}
-  cum = {
-    i: np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(p[:, :2], axis=0).T))])
-    for i, p in paths.items()
-  }
-  size = {i: cache.idm_box[i, 3:5] for i in idm}
-
-  def pose(i, s):
-    s = min(max(s, 0.0), cum[i][-1])
-    p = paths[i]
-    return (
-      np.interp(s, cum[i], p[:, 0]),
-      np.interp(s, cum[i], p[:, 1]),
-      np.interp(s, cum[i], np.unwrap(p[:, 2])),
-    )
-
-  def box(x, y, h, ln, wd):
-    return Polygon(geometry.box_corners(x, y, h, ln, wd))
-
-  def line(i, a, b):
-    a, b = min(max(a, 0.0), cum[i][-1]), min(max(b, 0.0), cum[i][-1])
-    if a >= cum[i][-1]:
-      a = cum[i][-2]
-    inner = [tuple(paths[i][k, :2]) for k in range(len(cum[i])) if a < cum[i][k] < b]
-    return LineString([pose(i, a)[:2], *inner, pose(i, b)[:2]])
-
-  out = []
-  for states in ego_states:
-    prog = {i: float(cache.idm_progress[i]) for i in idm}
-    vel = {i: float(cache.idm_speed[i]) for i in idm}
-    occ = {i: box(*cache.idm_box[i]) for i in idm}
-    agents = list(idm)
-    steps = [{i: (*pose(i, prog[i]), vel[i]) for i in agents}]
-    for k in range(1, ego_states.shape[1]):
-      e = states[k - 1]
-      occ["ego"] = box(e[0], e[1], e[2], PACIFICA.length, PACIFICA.width)
-      for i in list(agents):
-        x, y, _ = pose(i, prog[i])
-        if np.hypot(x - e[0], y - e[1]) > C.radius:
-          agents.remove(i)
-          occ.pop(i)
-      for i in agents:
-        ln, wd = size[i]
-        corridor = line(i, prog[i], cum[i][-1]).buffer(wd / 2, cap_style="flat")
-        hits = [(key, g) for key, g in occ.items() if key != i and g.intersects(corridor)]
-        h_i = pose(i, prog[i])[2]
-        if hits:
-          d = [occ[i].distance(g) for _, g in hits]
-          key = hits[int(np.argmin(d))][0]
-          if key == "ego":
-            lead_v = np.hypot(e[3], e[4]) * np.cos(e[2] - h_i)
-          else:
-            lead_v = vel[key] * np.cos(pose(key, prog[key])[2] - h_i)
-          new_v = _idm_speed(vel[i], min(d), lead_v, 0.0, cache.idm_target_velocity[i])
-        else:
-          rest = cum[i][-1] - prog[i]
-          new_v = _idm_speed(vel[i], rest, 0.0, ln / 2, cache.idm_target_velocity[i])
-        prog[i] += C.dt * vel[i]
-        vel[i] = new_v
-        foot = line(i, prog[i] - ln / 2, prog[i] + ln / 2 + vel[i] * C.headway_time)
-        here = box(*pose(i, prog[i]), ln, wd)
-        occ[i] = shapely.union(foot.buffer(wd / 2, cap_style="flat"), here)
-      steps.append({i: (*pose(i, prog[i]), vel[i]) for i in agents})
-    out.append(steps)
-  return out
+def _arc_length(path):
+  return float(np.hypot(*np.diff(path[:, :2], axis=0).T).sum())
 
 
-def _random_cache(rng):
-  """Straight lanes at random angles through a common region, vehicles snapped onto them."""
+def _random_states(rng, r, t=41):
+  """(R, T, 11) ego rollouts at constant velocity from random starts near the origin."""
+  states = np.zeros((r, t, 11))
+  for k in range(r):
+    h = rng.uniform(-np.pi, np.pi)
+    v = rng.uniform(0, 8)
+    start = rng.uniform(-15, 15, 2)
+    tt = np.arange(t) * 0.1
+    states[k, :, 0] = start[0] + v * np.cos(h) * tt
+    states[k, :, 1] = start[1] + v * np.sin(h) * tt
+    states[k, :, 2] = h
+    states[k, :, 3] = v
+  return states
+
+
+def _curved_lane(rng):
+  """Circular arc of 100 m through a random point near the origin, a vertex every 4 m."""
+  radius = rng.uniform(25, 60) * rng.choice([-1.0, 1.0])
+  h0 = rng.uniform(-np.pi, np.pi)
+  h = h0 + (np.arange(0.0, 101.0, 4.0) - 50.0) / radius
+  c = rng.uniform(-8, 8, 2)
+  x = c[0] + radius * (np.sin(h) - np.sin(h0))
+  y = c[1] - radius * (np.cos(h) - np.cos(h0))
+  return np.stack([x, y, h], -1)
+
+
+def _random_cache(rng, curved=False):
+  """Lanes at random angles through a common region (straight or curved), vehicles on them."""
   import types
 
   lanes = []
   for _ in range(3):
+    if curved:
+      lanes.append(_curved_lane(rng))
+      continue
     ang = rng.uniform(-np.pi, np.pi)
     c = rng.uniform(-8, 8, 2)
     d = np.array([np.cos(ang), np.sin(ang)])
@@ -342,9 +296,9 @@ def _random_cache(rng):
   for k in range(rng.integers(4, 8)):
     lane = lanes[k % 3]
     s = rng.uniform(20, 90)
-    d = lane[1, :2] - lane[0, :2]
-    xy = lane[0, :2] + s * d / np.linalg.norm(d)
-    boxes.append([*xy, lane[0, 2], rng.uniform(4, 5), rng.uniform(1.8, 2.2)])
+    cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(lane[:, :2], axis=0).T))])
+    pose = [np.interp(s, cum, lane[:, j]) for j in range(3)]
+    boxes.append([*pose, rng.uniform(4, 5), rng.uniform(1.8, 2.2)])
     paths.append(lane)
     prog.append(s)
     speed.append(rng.uniform(0, 12))
@@ -354,7 +308,7 @@ def _random_cache(rng):
     token="random",
     idm_mode=np.full(a, reactive.MODE_IDM, dtype=np.int8),
     idm_path=np.stack(paths),
-    idm_path_length=np.full(a, 120.0),
+    idm_path_length=np.array([_arc_length(p) for p in paths]),
     idm_progress=np.array(prog),
     idm_speed=np.array(speed),
     idm_target_velocity=np.full(a, 10.0),
@@ -371,19 +325,9 @@ def test_simulate_matches_per_rollout_shapely_reference(seed):
   rng = np.random.default_rng(seed)
   cache = _random_cache(rng)
   r = 3
-  t = 41
-  states = np.zeros((r, t, 11))
-  for k in range(r):
-    h = rng.uniform(-np.pi, np.pi)
-    v = rng.uniform(0, 8)
-    start = rng.uniform(-15, 15, 2)
-    tt = np.arange(t) * 0.1
-    states[k, :, 0] = start[0] + v * np.cos(h) * tt
-    states[k, :, 1] = start[1] + v * np.sin(h) * tt
-    states[k, :, 2] = h
-    states[k, :, 3] = v
+  states = _random_states(rng, r)
   boxes, vel, valid = reactive.simulate(cache, states)
-  ref = _reference(cache, states)
+  ref = shapely_reference(cache, states)
   for k in range(r):
     # Step 0 is the logged frame in both.
     for step, agents in enumerate(ref[k][1:], start=1):
@@ -391,3 +335,70 @@ def test_simulate_matches_per_rollout_shapely_reference(seed):
       for i, (x, y, _, v) in agents.items():
         np.testing.assert_allclose(boxes[k, step, i, :2], [x, y], atol=1e-6, err_msg=f"{k} {step}")
         np.testing.assert_allclose(np.hypot(*vel[k, step, i]), v, atol=1e-6)
+
+
+def _assert_same(got, want):
+  for g, w, name in zip(got, want, ("boxes", "velocity", "valid"), strict=True):
+    assert g.shape == w.shape and g.dtype == w.dtype, name
+    if name == "valid":
+      np.testing.assert_array_equal(g, w, err_msg=name)
+    else:
+      np.testing.assert_allclose(g, w, rtol=0, atol=1e-9, err_msg=name)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_simulate_equals_sequential_numpy_on_random_scenes(seed):
+  # The jitted update against the loop-per-vehicle numpy implementation it replaced.
+  rng = np.random.default_rng(seed)
+  for curved in (False, True):
+    cache = _random_cache(rng, curved=curved)
+    states = _random_states(rng, 3)
+    _assert_same(reactive.simulate(cache, states), sequential_numpy(cache, states))
+
+
+def test_simulate_equals_sequential_numpy_with_parked_and_pedestrians():
+  rng = np.random.default_rng(7)
+  agents = []
+  for i in range(14):
+    lane = i % 2
+    agents.append(
+      dict(
+        x=float(rng.uniform(-40, 100)),
+        y=0.0 if lane == 0 else 3.5,
+        heading=0.0 if lane == 0 else float(np.pi),
+        vx=float(rng.uniform(0, 12)) * (1 - 2 * lane),
+        track_id=f"t{i}",
+        name="vehicle" if i % 5 else "pedestrian",
+      )
+    )
+  # Parked beside the lane, slanted so that passing vehicles touch it (then it is hidden).
+  agents.append(dict(x=22.0, y=0.0, vx=8.0, track_id="passing", name="vehicle"))
+  agents.append(dict(x=30.0, y=-2.6, heading=0.5, track_id="parked", name="vehicle"))
+  agents.append(dict(x=70.0, y=-8.0, track_id="far", name="vehicle"))
+  cache = _cache(agents)
+  assert cache.idm_parked[-2:].all() and (cache.idm_mode == reactive.MODE_IDM).sum() > 5
+  t = np.arange(1, 9) * 0.5
+  poses = np.stack([cv(10.0), cv(3.0), np.stack([8 * t, np.minimum(t, 1.0), 0 * t], -1)])
+  states = scorer.simulate_poses(cache, poses)
+  got = reactive.simulate(cache, states)
+  _assert_same(got, sequential_numpy(cache, states))
+  assert not got[2][:, 1:, -2].all() and got[2][:, 1:, -1].all()
+  _assert_same(reactive.simulate(cache, states[1:2]), sequential_numpy(cache, states[1:2]))
+
+
+def test_footprint_window_overflow_is_redone(monkeypatch):
+  rng = np.random.default_rng(3)
+  cache = _random_cache(rng, curved=True)
+  states = _random_states(rng, 2)
+  want = reactive.simulate(cache, states)
+  # Half the bound is too small for the footprints on the 4 m vertex spacing: redone with room.
+  bound, run, windows = reactive._window, reactive._rollouts, []
+
+  def rollouts(*args, window, **kw):
+    windows.append(window)
+    return run(*args, window=window, **kw)
+
+  monkeypatch.setattr(reactive, "_window", lambda seg, reach: max(bound(seg, reach) // 2, 1))
+  monkeypatch.setattr(reactive, "_rollouts", rollouts)
+  _assert_same(reactive.simulate(cache, states), want)
+  assert len(windows) == 2 and windows[1] == 2 * windows[0]

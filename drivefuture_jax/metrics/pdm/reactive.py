@@ -46,20 +46,29 @@ to within `GEOMETRY_TOLERANCE` (GEOS itself simplifies buffer input lines by 1 %
 distance), NAVSIM's 1e-5 polygon simplification is left out, and equally distant leaders are
 resolved towards the lowest agent index, then the ego (the occupancy map's insertion order).
 
-The map work happens once in `idm_arrays` at cache build time; `simulate` is array code over R
-ego rollouts, with loops over the steps and the vehicles (in order, as NAVSIM). Each vehicle tests
-only the ego and the vehicles whose paths ever come within reach of its corridor (a static list),
-and computes polygon distances only for the geometries that meet its corridor.
+The map work happens once in `idm_arrays` at cache build time. `simulate` runs one jitted float64
+XLA program (`_rollouts`): a scan over the steps holding a loop over the vehicles (in order, as
+NAVSIM), each update vectorised over the R ego rollouts. Each vehicle tests only the ego and the
+vehicles whose paths ever come within reach of its corridor (a static list, padded and masked).
+A projected footprint occupies a window of W consecutive path segments, W bounded by the longest
+footprint (speeds never exceed max(initial, target + one step of acceleration)); a run whose
+footprint needed more is redone with twice the window, so the bound only decides speed. Vehicle
+count, candidates, segments, path vertices and rollouts are padded to powers of two (rollouts
+beyond 8 to multiples of 8), so scenes share compiled programs.
 
-Shapes: R ego rollouts, T = 41 steps, A agents, N simulated vehicles, M path vertices, S segments,
-P = 1 + S occupancy pieces (box, then path segments).
+Shapes: R ego rollouts, T = 41 steps, A agents, N simulated vehicles (NP padded), M path vertices,
+S segments, K candidate slots, P = 1 + W occupancy pieces (box, then footprint segments).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 
+import jax
+import jax.numpy as jnp
 import numpy as np
+from jax import lax
 
 from drivefuture_jax.metrics.pdm import geometry
 from drivefuture_jax.metrics.pdm.simulation import PACIFICA
@@ -262,21 +271,6 @@ def _pack(mode, path_list, length, progress, speed, target, snapped, parked):
   )
 
 
-def _pose_at(paths, cum, s):
-  """Poses (R, A, 3) at arc lengths s (R, A) along paths (A, M, 3) with cum (A, M)."""
-  m = paths.shape[1]
-  idx = np.clip((cum[None] <= s[..., None]).sum(-1) - 1, 0, m - 2)  # (R, A)
-  ai = np.broadcast_to(np.arange(paths.shape[0]), idx.shape)
-  c0 = cum[ai, idx]
-  seg = np.maximum(cum[ai, idx + 1] - c0, 1e-12)
-  w = np.clip((s - c0) / seg, 0.0, 1.0)
-  p0, p1 = paths[ai, idx], paths[ai, idx + 1]
-  xy = p0[..., :2] + w[..., None] * (p1[..., :2] - p0[..., :2])
-  # InterpolatedPath interpolates the unwrapped heading, i.e. the short way between vertices.
-  dh = (p1[..., 2] - p0[..., 2] + np.pi) % (2 * np.pi) - np.pi
-  return np.concatenate([xy, (p0[..., 2] + w * dh)[..., None]], -1)
-
-
 def _simplify(xy: np.ndarray, tol: float) -> np.ndarray:
   """Indices of the Douglas-Peucker simplification of a polyline (M, 2) to within tol."""
   keep = np.zeros(len(xy), dtype=bool)
@@ -306,6 +300,7 @@ class _Segments:
   a: np.ndarray  # (N, S, 2)
   ab: np.ndarray  # (N, S, 2)
   u: np.ndarray  # (N, S, 2) unit direction
+  norm: np.ndarray  # (N, S) length
   lo: np.ndarray  # (N, S) progress of the segment start on the IDM path (inf when padding)
   hi: np.ndarray  # (N, S)
   count: np.ndarray  # (N,)
@@ -314,7 +309,7 @@ class _Segments:
 
 
 def _segments(paths: np.ndarray, cum: np.ndarray) -> _Segments:
-  n, m = paths.shape[:2]
+  n = paths.shape[0]
   rows = []
   first_hi, last_lo = np.zeros(n), np.zeros(n)
   for j in range(n):
@@ -334,46 +329,103 @@ def _segments(paths: np.ndarray, cum: np.ndarray) -> _Segments:
     ab[j, : count[j]] = xy[k[1:]] - xy[k[:-1]]
     lo[j, : count[j]] = c[k[:-1]]
     hi[j, : count[j]] = c[k[1:]]
-  norm = np.linalg.norm(ab, axis=-1, keepdims=True)
-  u = np.where(norm > 0, ab / np.maximum(norm, 1e-300), [1.0, 0.0])
-  return _Segments(a, ab, u, lo, hi, count, first_hi, last_lo)
+  norm = np.linalg.norm(ab, axis=-1)
+  u = np.where(norm[..., None] > 0, ab / np.maximum(norm[..., None], 1e-300), [1.0, 0.0])
+  return _Segments(a, ab, u, norm, lo, hi, count, first_hi, last_lo)
 
 
-def _clip_rects(seg: _Segments, rows, lo, hi, half_width):
-  """Path segments of vehicles `rows` clipped to progress [lo, hi] (R, J), widened.
-
-  Returns:
-    rects (R, J, S, 6) as (cx, cy, ux, uy, half length, half width), on (R, J, S).
-  """
-  s_lo, s_hi = seg.lo[rows], seg.hi[rows]  # (J, S)
-  a_lo = np.maximum(lo[..., None], s_lo)
-  a_hi = np.minimum(hi[..., None], s_hi)
-  on = a_hi > a_lo
-  finite = np.isfinite(s_lo)
-  base = np.where(finite, s_lo, 0.0)
-  span = np.maximum(np.where(finite, np.where(finite, s_hi, 1.0) - base, 1.0), 1e-300)
-  f0 = np.where(on, (np.where(on, a_lo, 0.0) - base) / span, 0.0)
-  f1 = np.where(on, (np.where(on, a_hi, 0.0) - base) / span, 0.0)
-  ab = seg.ab[rows]
-  centre = seg.a[rows] + 0.5 * (f0 + f1)[..., None] * ab
-  half = 0.5 * (f1 - f0) * np.linalg.norm(ab, axis=-1)
-  u = np.broadcast_to(seg.u[rows], centre.shape)
-  hw = np.broadcast_to(half_width[..., None], half.shape)
-  return np.concatenate([centre, u, half[..., None], hw[..., None]], -1), on
+def _points_to_segments(pts, a, b):
+  """Distances (..., P, S) of points (..., P, 2) to segments a-b (..., S, 2)."""
+  ab = b - a
+  l2 = np.maximum((ab**2).sum(-1), 1e-300)[..., None, :]
+  rel = pts[..., :, None, :] - a[..., None, :, :]
+  t = np.clip((rel * ab[..., None, :, :]).sum(-1) / l2, 0.0, 1.0)
+  return np.linalg.norm(rel - t[..., None] * ab[..., None, :, :], axis=-1)
 
 
-def _box_rect(box):
-  """(..., 5) boxes -> (..., 6) rectangles."""
-  return np.concatenate(
+def _candidates(seg: _Segments, reach: np.ndarray, width: np.ndarray, centre: np.ndarray):
+  """(N, N) whether vehicle j's occupancy can ever meet vehicle i's corridor (row i)."""
+  n, s = seg.lo.shape
+  on = np.arange(s)[None] < seg.count[:, None]  # (N, S)
+  a, b = seg.a, seg.a + seg.ab
+  pts = np.concatenate([a, b, centre[:, None, :2]], 1)  # (N, 2S + 1, 2)
+  pts_on = np.concatenate([on, on, np.ones((n, 1), dtype=bool)], 1)
+  near = np.zeros((n, n), dtype=bool)
+  for i in range(n):
+    ci = seg.count[i]
+    a_i, b_i = a[i, :ci], b[i, :ci]
+    d_pts = np.where(pts_on, _points_to_segments(pts, a_i, b_i).min(-1), np.inf).min(-1)
+    ends = np.concatenate([a_i, b_i])  # (2 ci, 2)
+    d_rev = _points_to_segments(np.broadcast_to(ends, (n, *ends.shape)), a, b)  # (N, 2 ci, S)
+    d_rev = np.where(on[:, None], d_rev, np.inf).min((1, 2))
+    crossing = geometry.segments_intersect(
+      a_i[None, :, None], b_i[None, :, None], a[:, None], b[:, None]
+    )
+    crossing = (crossing & on[:, None]).any((1, 2))
+    gap = np.where(crossing, 0.0, np.minimum(d_pts, d_rev))
+    # Margin: boxes sit on the unsimplified path, within the tolerance of these segments.
+    near[i] = gap <= width[i] / 2 + reach + 2 * GEOMETRY_TOLERANCE
+    near[i, i] = False
+  return near
+
+
+def _window(seg: _Segments, reach_ahead: np.ndarray) -> int:
+  """Most segments a projected footprint can span: its progress range is at most reach_ahead."""
+  best = 1
+  for j, cnt in enumerate(seg.count):
+    lo, hi = seg.lo[j, :cnt], seg.hi[j, :cnt]
+    # A range starting just before the end of segment k reaches up to hi[k] + reach_ahead.
+    last = np.searchsorted(lo, hi + reach_ahead[j], side="left")
+    best = max(best, int((last - np.arange(cnt)).max()))
+  return best
+
+
+def _bucket(k: int, least: int = 1) -> int:
+  """Padded size: the next power of two, so scenes share few compiled shapes."""
+  return max(least, 1 << max(int(k) - 1, 0).bit_length())
+
+
+def _rollout_bucket(r: int) -> int:
+  return _bucket(r) if r <= 8 else -(-r // 8) * 8
+
+
+# Array code of the per-vehicle update (jnp, float64), vehicles on the leading axis.
+
+
+def _box_rect(pose, length, width):
+  """Poses (..., 3) with scalar length and width -> rectangles (..., 6)."""
+  ones = jnp.ones_like(pose[..., :1])
+  return jnp.concatenate(
     [
-      box[..., :2],
-      np.cos(box[..., 2:3]),
-      np.sin(box[..., 2:3]),
-      box[..., 3:4] / 2,
-      box[..., 4:5] / 2,
+      pose[..., :2],
+      jnp.cos(pose[..., 2:3]),
+      jnp.sin(pose[..., 2:3]),
+      ones * (length / 2),
+      ones * (width / 2),
     ],
     -1,
   )
+
+
+def _clip_rects(a, ab, u, norm, s_lo, s_hi, lo, hi, half_width):
+  """Path segments (..., S) clipped to progress [lo, hi] (R,), widened by half_width.
+
+  Returns:
+    rects (R, S, 6) as (cx, cy, ux, uy, half length, half width), on (R, S).
+  """
+  a_lo = jnp.maximum(lo[:, None], s_lo)
+  a_hi = jnp.minimum(hi[:, None], s_hi)
+  on = a_hi > a_lo
+  finite = jnp.isfinite(s_lo)
+  base = jnp.where(finite, s_lo, 0.0)
+  span = jnp.maximum(jnp.where(finite, jnp.where(finite, s_hi, 1.0) - base, 1.0), 1e-300)
+  f0 = jnp.where(on, (jnp.where(on, a_lo, 0.0) - base) / span, 0.0)
+  f1 = jnp.where(on, (jnp.where(on, a_hi, 0.0) - base) / span, 0.0)
+  centre = a + 0.5 * (f0 + f1)[..., None] * ab
+  half = 0.5 * (f1 - f0) * norm
+  u = jnp.broadcast_to(u, centre.shape)
+  hw = jnp.broadcast_to(half_width, half.shape)
+  return jnp.concatenate([centre, u, half[..., None], hw[..., None]], -1), on
 
 
 def _frame(p, q):
@@ -383,27 +435,31 @@ def _frame(p, q):
   return dx * pux + dy * puy, dy * pux - dx * puy, pux * qux + puy * quy, pux * quy - puy * qux
 
 
-def _rects_intersect(p, q):
-  """Separating-axis test of rectangles (..., 6); touching rectangles intersect."""
-  lon, lat, c, s = _frame(p, q)
-  ac, as_ = np.abs(c), np.abs(s)
-  phl, phw, qhl, qhw = p[..., 4], p[..., 5], q[..., 4], q[..., 5]
+def _sat(lon, lat, c, s, phl, phw, qhl, qhw):
+  """Separating-axis test in p's frame; touching rectangles intersect."""
+  ac, as_ = jnp.abs(c), jnp.abs(s)
   # p's axes, then q's (the centre offset rotated by the heading difference).
-  ok = np.abs(lon) <= phl + qhl * ac + qhw * as_ + _EPS
-  ok &= np.abs(lat) <= phw + qhl * as_ + qhw * ac + _EPS
-  ok &= np.abs(lon * c + lat * s) <= qhl + phl * ac + phw * as_ + _EPS
-  ok &= np.abs(lat * c - lon * s) <= qhw + phl * as_ + phw * ac + _EPS
+  ok = jnp.abs(lon) <= phl + qhl * ac + qhw * as_ + _EPS
+  ok &= jnp.abs(lat) <= phw + qhl * as_ + qhw * ac + _EPS
+  ok &= jnp.abs(lon * c + lat * s) <= qhl + phl * ac + phw * as_ + _EPS
+  ok &= jnp.abs(lat * c - lon * s) <= qhw + phl * as_ + phw * ac + _EPS
   return ok
 
 
-def _corner_distance(lon, lat, c, s, phl, phw, qhl, qhw):
-  """Smallest distance of q's corners to rectangle p, in p's frame."""
+def _rects_intersect(p, q):
+  """Separating-axis test of rectangles (..., 6)."""
+  return _sat(*_frame(p, q), p[..., 4], p[..., 5], q[..., 4], q[..., 5])
+
+
+def _corner_distance2(lon, lat, c, s, phl, phw, qhl, qhw):
+  """Smallest squared distance of q's corners to rectangle p, in p's frame."""
   best = None
   for sl, sw in ((1.0, 1.0), (1.0, -1.0), (-1.0, 1.0), (-1.0, -1.0)):
     x = lon + sl * qhl * c - sw * qhw * s
     y = lat + sl * qhl * s + sw * qhw * c
-    d = np.hypot(np.maximum(np.abs(x) - phl, 0.0), np.maximum(np.abs(y) - phw, 0.0))
-    best = d if best is None else np.minimum(best, d)
+    dx, dy = jnp.maximum(jnp.abs(x) - phl, 0.0), jnp.maximum(jnp.abs(y) - phw, 0.0)
+    d = dx * dx + dy * dy
+    best = d if best is None else jnp.minimum(best, d)
   return best
 
 
@@ -415,46 +471,160 @@ def _rects_distance(p, q):
   """
   lon, lat, c, s = _frame(p, q)
   phl, phw, qhl, qhw = p[..., 4], p[..., 5], q[..., 4], q[..., 5]
-  d = np.minimum(
-    _corner_distance(lon, lat, c, s, phl, phw, qhl, qhw),
-    _corner_distance(lon * c + lat * s, lat * c - lon * s, c, -s, qhl, qhw, phl, phw),
+  d2 = jnp.minimum(
+    _corner_distance2(lon, lat, c, s, phl, phw, qhl, qhw),
+    _corner_distance2(lon * c + lat * s, lat * c - lon * s, c, -s, qhl, qhw, phl, phw),
   )
-  return np.where(_rects_intersect(p, q), 0.0, d)
+  return jnp.where(_sat(lon, lat, c, s, phl, phw, qhl, qhw), 0.0, jnp.sqrt(d2))
 
 
-def _candidates(seg: _Segments, reach: np.ndarray, width: np.ndarray, box0: np.ndarray):
-  """Static lists of the vehicles whose occupancy can ever meet a vehicle's corridor."""
-  n = len(reach)
-  out = []
-  for i in range(n):
-    ci = seg.count[i]
-    a_i, b_i = seg.a[i, :ci], seg.a[i, :ci] + seg.ab[i, :ci]
-    near = []
-    for j in range(n):
-      if j == i:
-        continue
-      cj = seg.count[j]
-      pts = np.concatenate([seg.a[j, :cj], seg.a[j, :cj] + seg.ab[j, :cj], box0[j : j + 1, :2]])
-      d_pts = _points_to_polyline(pts, a_i, b_i).min()
-      d_rev = _points_to_polyline(
-        np.concatenate([a_i, b_i]), seg.a[j, :cj], seg.a[j, :cj] + seg.ab[j, :cj]
-      ).min()
-      crossing = geometry.segments_intersect(
-        a_i[:, None], b_i[:, None], seg.a[j, None, :cj], (seg.a[j, :cj] + seg.ab[j, :cj])[None]
-      ).any()
-      gap = 0.0 if crossing else min(d_pts, d_rev)
-      # Margin: boxes sit on the unsimplified path, within the tolerance of these segments.
-      if gap <= width[i] / 2 + reach[j] + 2 * GEOMETRY_TOLERANCE:
-        near.append(j)
-    out.append(np.asarray(near, dtype=int))
-  return out
+def _pose_at(path, cum, s, m):
+  """Poses (R, 3) at arc lengths s (R,) along one path (M, 3) with cum (M,).
+
+  m is the cache's path length: the segment index stops at m - 2 as on the unpadded paths.
+  """
+  idx = jnp.clip((cum[None] <= s[:, None]).sum(-1) - 1, 0, m - 2)
+  c0 = cum[idx]
+  seg = jnp.maximum(cum[idx + 1] - c0, 1e-12)
+  w = jnp.clip((s - c0) / seg, 0.0, 1.0)
+  p0, p1 = path[idx], path[idx + 1]
+  xy = p0[:, :2] + w[:, None] * (p1[:, :2] - p0[:, :2])
+  # InterpolatedPath interpolates the unwrapped heading, i.e. the short way between vertices.
+  dh = jnp.mod(p1[:, 2] - p0[:, 2] + jnp.pi, 2 * jnp.pi) - jnp.pi
+  return jnp.concatenate([xy, (p0[:, 2] + w * dh)[:, None]], -1)
 
 
-def _points_to_polyline(pts, a, b):
-  ab = b - a
-  l2 = np.maximum((ab**2).sum(-1), 1e-300)
-  t = np.clip(((pts[:, None] - a[None]) * ab[None]).sum(-1) / l2, 0.0, 1.0)
-  return np.linalg.norm(pts[:, None] - (a[None] + t[..., None] * ab[None]), axis=-1).min(-1)
+@functools.partial(jax.jit, static_argnames=("config", "window"))
+def _rollouts(ego, n, m, v0, prog0, box0, paths, cum, seg, cand, cand_on, *, config, window):
+  """Steps 1 ... T - 1 of the IDM vehicles for each rollout.
+
+  Args:
+    ego: (T, R, 11) ego states; n: number of vehicles (rows beyond are padding).
+    m: vertices per path in the cache (rows beyond are padding).
+    v0, prog0: (NP,) initial speeds and progress; box0: (NP, 5) snapped boxes.
+    paths: (NP, M, 3); cum: (NP, M) arc lengths.
+    seg: dict of per-vehicle arrays: segment a, ab, u (NP, S + window + 1, 2), norm, lo, hi
+      (NP, S + window + 1), end, first_hi, last_lo, length, width, target (NP,).
+    cand: (NP, K) occupancy slots each vehicle tests (NP is the ego), cand_on (NP, K).
+    window: footprint segments stored per vehicle (W).
+
+  Returns:
+    pose (T - 1, NP, R, 3), speed (T - 1, NP, R), active (T - 1, NP, R), and whether a
+    footprint needed more than `window` segments (then the results are not valid).
+  """
+  c = config
+  n_pad, r = v0.shape[0], ego.shape[1]
+  n_seg = seg["lo"].shape[1] - window - 1
+  approach = 2.0 * jnp.sqrt(c.accel_max * c.decel_max)
+  rows = jnp.arange(r)
+  end, length, width = seg["end"], seg["length"], seg["width"]
+  start = jnp.broadcast_to(jnp.minimum(prog0, end)[:, None], (n_pad, r))
+  pose = jax.vmap(_pose_at, in_axes=(0, 0, 0, None))(paths, cum, start, m)
+  # Occupancy slots: vehicles then the ego (slot NP); piece 0 the box, pieces 1.. the footprint.
+  occ = jnp.zeros((n_pad + 1, r, 1 + window, 6), dtype=pose.dtype)
+  occ = occ.at[:n_pad, :, 0].set(
+    jax.vmap(_box_rect)(jnp.broadcast_to(box0[:, None, :3], (n_pad, r, 3)), length, width)
+  )
+  real = jnp.arange(n_pad + 1) < n
+  occ_on = jnp.zeros((n_pad + 1, r, 1 + window), dtype=bool)
+  occ_on = occ_on.at[:, :, 0].set((real | (jnp.arange(n_pad + 1) == n_pad))[:, None])
+  active = jnp.broadcast_to(real[:n_pad, None], (n_pad, r))
+  prog = jnp.broadcast_to(prog0[:, None], (n_pad, r))
+  v = jnp.broadcast_to(v0[:, None], (n_pad, r))
+  win = jnp.arange(window)
+
+  def vehicle(i, carry, e, ego_speed, active):
+    prog, v, pose, occ, occ_on, overflow = carry
+    at = functools.partial(lax.dynamic_index_in_dim, index=i, keepdims=False)
+    sg = {k: at(x) for k, x in seg.items()}
+    live, p_i, v_i, own, own_on = at(active), at(prog), at(v), at(occ), at(occ_on)
+    half_w = sg["width"] / 2
+    bounded = jnp.minimum(p_i, sg["end"])
+    lo = jnp.where(bounded >= sg["end"], sg["last_lo"], bounded)
+    first = {k: sg[k][:n_seg] for k in ("a", "ab", "u", "norm", "lo", "hi")}
+    corridor, cor_on = _clip_rects(
+      first["a"],
+      first["ab"],
+      first["u"],
+      first["norm"],
+      first["lo"],
+      first["hi"],
+      lo,
+      jnp.broadcast_to(sg["end"], lo.shape),
+      half_w,
+    )  # (R, S, 6)
+    slots = at(cand)
+    other = occ[slots]  # (K, R, P, 6)
+    other_on = occ_on[slots] & at(cand_on)[:, None, None]
+    meet = _rects_intersect(corridor[None, :, :, None], other[:, :, None])  # (K, R, S, P)
+    hit = (meet & cor_on[None, :, :, None] & other_on[:, :, None]).any((-1, -2))  # (K, R)
+    d = _rects_distance(own[None, :, :, None], other[:, :, None])  # (K, R, P, P)
+    ok = own_on[None, :, :, None] & other_on[:, :, None]
+    dist = jnp.where(hit, jnp.where(ok, d, jnp.inf).min((-1, -2)), jnp.inf)
+    has_lead = hit.any(0)
+    jj = jnp.argmin(dist, axis=0)  # the lowest slot among equally near ones
+    lead_slot = slots[jj]
+    is_ego = lead_slot == n_pad
+    js = jnp.minimum(lead_slot, n_pad - 1)
+    head = at(pose)[:, 2]
+    lead_speed = jnp.where(is_ego, ego_speed, v[js, rows])
+    lead_head = jnp.where(is_ego, e[:, 2], pose[js, rows, 2])
+    lead_v = jnp.where(has_lead, lead_speed * jnp.cos(lead_head - head), 0.0)
+    gap = jnp.where(has_lead, dist[jj, rows], sg["end"] - p_i)
+    rear = jnp.where(has_lead, 0.0, sg["length"] / 2)
+    s_star = c.min_gap_to_lead_agent + v_i * c.headway_time + v_i * (v_i - lead_v) / approach
+    s_alpha = jnp.maximum(gap - rear, c.min_gap_to_lead_agent)
+    acc = c.accel_max * (1.0 - (v_i / sg["target"]) ** c.exponent - (s_star / s_alpha) ** 2)
+    acc = jnp.clip(acc, -c.decel_max, c.accel_max)
+    p_new = jnp.where(live, p_i + c.dt * v_i, p_i)
+    v_new = jnp.where(live, jnp.maximum(v_i + c.dt * acc, 0.0), v_i)
+    pose_i = _pose_at(at(paths), at(cum), jnp.minimum(p_new, sg["end"]), m)
+    # Projected footprint: the box and the buffered path up to speed x headway ahead.
+    f_lo = jnp.clip(p_new - sg["length"] / 2, 0.0, sg["end"])
+    f_hi = jnp.clip(p_new + sg["length"] / 2 + v_new * c.headway_time, 0.0, sg["end"])
+    same = f_hi <= f_lo
+    tail = same & (f_lo > 0)
+    f_lo, f_hi = (
+      jnp.where(tail, sg["last_lo"], jnp.where(same, 0.0, f_lo)),
+      jnp.where(tail, sg["end"], jnp.where(same, sg["first_hi"], f_hi)),
+    )
+    # The footprint's segments start at the first one ending after f_lo.
+    w0 = (sg["hi"][None, :n_seg] <= f_lo[:, None]).sum(-1)
+    idx = w0[:, None] + win  # (R, W)
+    part = {k: sg[k][idx] for k in ("a", "ab", "u", "norm", "lo", "hi")}
+    rects, rects_on = _clip_rects(
+      part["a"], part["ab"], part["u"], part["norm"], part["lo"], part["hi"], f_lo, f_hi, half_w
+    )
+    overflow |= (live & (sg["lo"][w0 + window] < f_hi)).any()
+    occ_i = jnp.concatenate([_box_rect(pose_i, sg["length"], sg["width"])[:, None], rects], 1)
+    on_i = jnp.concatenate([live[:, None], rects_on & live[:, None]], 1)
+    put = functools.partial(lax.dynamic_update_index_in_dim, index=i, axis=0)
+    return (
+      put(prog, p_new),
+      put(v, v_new),
+      put(pose, pose_i),
+      put(occ, occ_i),
+      put(occ_on, on_i),
+      overflow,
+    )
+
+  def step(carry, e):
+    prog, v, pose, occ, occ_on, active, overflow = carry
+    # NAVSIM builds this ego footprint with the rear axle as the box centre.
+    occ = occ.at[n_pad, :, 0].set(_box_rect(e[:, :3], PACIFICA.length, PACIFICA.width))
+    far = jnp.hypot(pose[..., 0] - e[None, :, 0], pose[..., 1] - e[None, :, 1]) > c.radius
+    active = active & ~far
+    occ_on = occ_on.at[:n_pad].set(occ_on[:n_pad] & active[..., None])
+    ego_speed = jnp.hypot(e[:, 3], e[:, 4])
+    body = functools.partial(vehicle, e=e, ego_speed=ego_speed, active=active)
+    prog, v, pose, occ, occ_on, overflow = lax.fori_loop(
+      0, n, body, (prog, v, pose, occ, occ_on, overflow)
+    )
+    return (prog, v, pose, occ, occ_on, active, overflow), (pose, v, active)
+
+  init = (prog, v, pose, occ, occ_on, active, jnp.zeros((), dtype=bool))
+  carry, out = lax.scan(step, init, ego[:-1])
+  return (*out, carry[-1])
 
 
 def simulate(cache, ego_states: np.ndarray, config: ReactiveConfig = ReactiveConfig()):
@@ -487,114 +657,108 @@ def simulate(cache, ego_states: np.ndarray, config: ReactiveConfig = ReactiveCon
   idm = np.flatnonzero(mode == MODE_IDM)
   parked = np.flatnonzero(cache.idm_parked & vehicle & raw_valid[0] & (mode != MODE_IDM))
   box0 = cache.agent_boxes[0]
-  if len(idm) == 0:
-    if len(parked):
+  if len(idm) == 0 or t < 2:
+    if len(parked) and t > 1:
       boxes[:, 1:, parked] = box0[parked]
       vel[:, 1:, parked] = cache.agent_velocity[0, parked]
       valid[:, 1:, parked] = True
     return boxes, vel, valid
-  c = config
+  pose, speed, active = _run(cache, idm, np.asarray(ego_states, dtype=np.float64), config)
+  n = len(idm)
+  length, width = cache.idm_box[idm, 3], cache.idm_box[idm, 4]
+  cur = np.concatenate([pose, np.broadcast_to(np.stack([length, width], -1), (r, t - 1, n, 2))], -1)
+  boxes[:, 1:, idm] = cur
+  vel[:, 1:, idm] = speed[..., None] * np.stack([np.cos(pose[..., 2]), np.sin(pose[..., 2])], -1)
+  valid[:, 1:, idm] = active
+  if len(parked):
+    # Standing vehicles are added where they do not touch a simulated vehicle.
+    pc = geometry.box_corners(*np.moveaxis(box0[parked], -1, 0))  # (Q, 4, 2)
+    ac = geometry.box_corners(*np.moveaxis(cur, -1, 0))  # (R, T - 1, N, 4, 2)
+    hit = geometry.boxes_intersect(pc[:, None], ac[:, :, None]) & active[:, :, None]
+    show = ~hit.any(-1)  # (R, T - 1, Q)
+    sub = boxes[:, 1:, parked]
+    boxes[:, 1:, parked] = np.where(show[..., None], box0[parked], sub)
+    sub = vel[:, 1:, parked]
+    vel[:, 1:, parked] = np.where(show[..., None], cache.agent_velocity[0, parked], sub)
+    valid[:, 1:, parked] = show
+  return boxes, vel, valid
+
+
+def _run(cache, idm, ego_states, config):
+  """Padded inputs of `_rollouts`, its call and its outputs (R, T - 1, N, ...) for the vehicles."""
+  r, t = ego_states.shape[:2]
   n = len(idm)
   paths = cache.idm_path[idm]
   cum = np.stack([_arc(p[:, :2]) for p in paths])
   end = cum[:, -1]
   length = cache.idm_box[idm, 3]
   width = cache.idm_box[idm, 4]
-  half_w = width / 2
   seg = _segments(paths, cum)
   # Farthest any point of a vehicle's occupancy gets from its path: box corners or the buffer.
   reach = np.maximum(np.hypot(length / 2, width / 2), width / 2)
-  cand = _candidates(seg, reach, width, cache.idm_box[idm])
-  prog = np.broadcast_to(cache.idm_progress[idm], (r, n)).copy()
-  v = np.broadcast_to(cache.idm_speed[idm], (r, n)).copy()
+  near = _candidates(seg, reach, width, cache.idm_box[idm])
+  speed0 = cache.idm_speed[idm]
   target = cache.idm_target_velocity[idm]
-  active = np.ones((r, n), dtype=bool)
-  approach = 2.0 * np.sqrt(c.accel_max * c.decel_max)
-  pose = _pose_at(paths, cum, np.minimum(prog, end))  # to_se2 of every vehicle
-  # Occupancy pieces: slot n is the ego; piece 0 the box, pieces 1.. the buffered path segments.
-  n_seg = seg.lo.shape[1]
-  occ = np.zeros((r, n + 1, 1 + n_seg, 6))
-  occ_on = np.zeros((r, n + 1, 1 + n_seg), dtype=bool)
-  occ[:, :n, 0] = _box_rect(cache.idm_box[idm])
-  occ_on[:, :n, 0] = True
-  occ_on[:, n, 0] = True
-  ego_dims = np.broadcast_to([PACIFICA.length, PACIFICA.width], (r, 2))
-  rows = np.arange(r)
-  for step in range(1, t):
-    ego = ego_states[:, step - 1]
-    # NAVSIM builds this ego footprint with the rear axle as the box centre.
-    occ[:, n, 0] = _box_rect(np.concatenate([ego[:, :3], ego_dims], -1))
-    far = np.hypot(pose[..., 0] - ego[:, None, 0], pose[..., 1] - ego[:, None, 1]) > c.radius
-    active &= ~far
-    occ_on[:, :n] &= active[..., None]
-    ego_speed = np.hypot(ego[:, 3], ego[:, 4])
-    for i in range(n):
-      live = active[:, i]
-      if not live.any():
-        continue
-      slots = np.append(cand[i], n)
-      bounded = np.minimum(prog[:, i], end[i])
-      at_end = bounded >= end[i]
-      lo = np.where(at_end, seg.last_lo[i], bounded)
-      corridor, cor_on = _clip_rects(seg, [i], lo[:, None], np.full((r, 1), end[i]), half_w[[i]])
-      corridor, cor_on = corridor[:, 0], cor_on[:, 0]  # (R, S, 6)
-      other, other_on = occ[:, slots], occ_on[:, slots]  # (R, J, P, 6)
-      meet = _rects_intersect(corridor[:, None, :, None], other[:, :, None])
-      hit = (meet & cor_on[:, None, :, None] & other_on[:, :, None]).any((-1, -2))  # (R, J)
-      dist = np.full(hit.shape, np.inf)
-      hr, hj = np.nonzero(hit)
-      if len(hr):
-        own, own_on = occ[hr, i], occ_on[hr, i]  # (H, P, 6)
-        d = _rects_distance(own[:, :, None], other[hr, hj][:, None])
-        ok = own_on[:, :, None] & other_on[hr, hj][:, None]
-        dist[hr, hj] = np.where(ok, d, np.inf).min((-1, -2))
-      has_lead = hit.any(-1)
-      jj = np.argmin(dist, axis=-1)
-      lead_slot = slots[jj]
-      is_ego = lead_slot == n
-      js = np.minimum(lead_slot, n - 1)
-      head = pose[:, i, 2]
-      lead_speed = np.where(is_ego, ego_speed, v[rows, js])
-      lead_head = np.where(is_ego, ego[:, 2], pose[rows, js, 2])
-      lead_v = np.where(has_lead, lead_speed * np.cos(lead_head - head), 0.0)
-      gap = np.where(has_lead, dist[rows, jj], end[i] - prog[:, i])
-      rear = np.where(has_lead, 0.0, length[i] / 2)
-      vi = v[:, i]
-      s_star = c.min_gap_to_lead_agent + vi * c.headway_time + vi * (vi - lead_v) / approach
-      s_alpha = np.maximum(gap - rear, c.min_gap_to_lead_agent)
-      acc = c.accel_max * (1.0 - (vi / target[i]) ** c.exponent - (s_star / s_alpha) ** 2)
-      acc = np.clip(acc, -c.decel_max, c.accel_max)
-      prog[:, i] = np.where(live, prog[:, i] + c.dt * vi, prog[:, i])
-      v[:, i] = np.where(live, np.maximum(vi + c.dt * acc, 0.0), vi)
-      pose[:, i] = _pose_at(paths[[i]], cum[[i]], np.minimum(prog[:, [i]], end[i]))[:, 0]
-      # Projected footprint: the box and the buffered path up to speed x headway ahead.
-      f_lo = np.clip(prog[:, i] - length[i] / 2, 0.0, end[i])
-      f_hi = np.clip(prog[:, i] + length[i] / 2 + v[:, i] * c.headway_time, 0.0, end[i])
-      same = f_hi <= f_lo
-      f_lo, f_hi = (
-        np.where(same & (f_lo > 0), seg.last_lo[i], np.where(same, 0.0, f_lo)),
-        np.where(same & (f_lo > 0), end[i], np.where(same, seg.first_hi[i], f_hi)),
+  # Speeds never exceed max(initial, target + one step of acceleration) under IDM.
+  v_max = np.maximum(speed0, target + config.dt * config.accel_max)
+  window = _bucket(_window(seg, length + v_max * config.headway_time + 1e-6))
+  n_pad = _bucket(n, 2)
+  k = _bucket(int(near.sum(1).max()) + 1, 2)
+  s_pad = _bucket(seg.lo.shape[1])
+  m_pad = _bucket(paths.shape[1], 2)
+  r_pad = _rollout_bucket(r)
+  cand = np.zeros((n_pad, k), dtype=np.int32)
+  cand_on = np.zeros((n_pad, k), dtype=bool)
+  for i in range(n):
+    # Ascending agent order, then the ego: ties in distance go to the earliest entry.
+    slots = np.append(np.flatnonzero(near[i]), n_pad)
+    cand[i, : len(slots)] = slots
+    cand_on[i, : len(slots)] = True
+
+  def pad(x, shape, fill=0.0, edge=False):
+    out = np.full(shape, fill, dtype=x.dtype)
+    out[tuple(slice(0, d) for d in x.shape)] = x
+    if edge and shape[1] > x.shape[1]:
+      out[: x.shape[0], x.shape[1] :] = x[:, -1:]
+    return out
+
+  ego = np.concatenate([ego_states, np.repeat(ego_states[-1:], r_pad - r, 0)], 0)
+  ego = np.ascontiguousarray(np.moveaxis(ego, 0, 1))  # (T, R, 11)
+  while True:
+    s_all = s_pad + window + 1
+    arrays = dict(
+      a=pad(seg.a, (n_pad, s_all, 2)),
+      ab=pad(seg.ab, (n_pad, s_all, 2)),
+      u=pad(seg.u, (n_pad, s_all, 2)),
+      norm=pad(seg.norm, (n_pad, s_all)),
+      lo=pad(seg.lo, (n_pad, s_all), np.inf),
+      hi=pad(seg.hi, (n_pad, s_all), np.inf),
+      end=pad(end, (n_pad,)),
+      first_hi=pad(seg.first_hi, (n_pad,)),
+      last_lo=pad(seg.last_lo, (n_pad,)),
+      length=pad(length, (n_pad,)),
+      width=pad(width, (n_pad,)),
+      target=pad(target, (n_pad,), 1.0),
+    )
+    with jax.enable_x64(True):
+      out = _rollouts(
+        ego,
+        np.int32(n),
+        np.int32(paths.shape[1]),
+        pad(speed0, (n_pad,)),
+        pad(cache.idm_progress[idm], (n_pad,)),
+        pad(cache.idm_box[idm], (n_pad, 5)),
+        pad(paths, (n_pad, m_pad, 3), edge=True),
+        pad(cum, (n_pad, m_pad), edge=True),
+        arrays,
+        cand,
+        cand_on,
+        config=config,
+        window=window,
       )
-      rects, rects_on = _clip_rects(seg, [i], f_lo[:, None], f_hi[:, None], half_w[[i]])
-      occ[:, i, 0] = _box_rect(
-        np.concatenate([pose[:, i], np.broadcast_to([length[i], width[i]], (r, 2))], -1)
-      )
-      occ[:, i, 1:] = rects[:, 0]
-      occ_on[:, i, 0] = live
-      occ_on[:, i, 1:] = rects_on[:, 0] & live[:, None]
-    cur = np.concatenate([pose, np.broadcast_to(np.stack([length, width], -1), (r, n, 2))], -1)
-    boxes[:, step][:, idm] = cur
-    vel[:, step][:, idm] = v[..., None] * np.stack([np.cos(pose[..., 2]), np.sin(pose[..., 2])], -1)
-    valid[:, step][:, idm] = active
-    if len(parked):
-      # Standing vehicles are added where they do not touch a simulated vehicle.
-      pc = geometry.box_corners(*np.moveaxis(box0[parked], -1, 0))  # (Q, 4, 2)
-      ac = geometry.box_corners(*np.moveaxis(cur, -1, 0))  # (R, N, 4, 2)
-      hit = geometry.boxes_intersect(pc[None, :, None], ac[:, None]) & active[:, None]
-      show = ~hit.any(-1)
-      boxes[:, step][:, parked] = np.where(show[..., None], box0[parked], boxes[:, step][:, parked])
-      vel[:, step][:, parked] = np.where(
-        show[..., None], cache.agent_velocity[0, parked], vel[:, step][:, parked]
-      )
-      valid[:, step][:, parked] = show
-  return boxes, vel, valid
+      pose, speed, active, overflow = jax.device_get(out)
+    if not overflow:
+      break
+    window *= 2  # a footprint spanned more segments than the bound: redo with room
+  pose = np.moveaxis(pose[:, :n, :r], 2, 0)  # (R, T - 1, N, 3)
+  return pose, np.moveaxis(speed[:, :n, :r], 2, 0), np.moveaxis(active[:, :n, :r], 2, 0)
