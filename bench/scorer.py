@@ -2,8 +2,10 @@
 
 Scenes are synthetic straight roads with a few agents and a red light. Run:
 `python bench/scorer.py [--repeats N]`; it prints
-`reactive: <ms> ms per 100 proposals` (the reactive IDM traffic of two-stage scoring, about 20
-simulated vehicles) and then, as the last line,
+`reactive: <ms> ms per 100 proposals, <ms> ms per rollout` (the reactive IDM traffic of two-stage
+scoring, about 20 simulated vehicles, steady state), the same over the first pass (which
+compiles), the speed-up over the per-rollout shapely reference of the tests (NAVSIM's algorithm,
+one rollout) and then, as the last line,
 `scorer: <ms> ms per 100 proposals, <ms> ms per scene cache`.
 
 `--reference [REV]` also times the scorer as of git revision REV (default: the last revision
@@ -75,9 +77,18 @@ def measure(repeats: int) -> tuple[float, float]:
   return score_ms, build_ms
 
 
-def measure_reactive(repeats: int) -> float:
-  """ms per 100 proposals of `reactive.simulate` (the traffic alone) on the benchmark scenes."""
+def measure_reactive(repeats: int) -> dict[str, float]:
+  """Timings in ms of `reactive.simulate` (the traffic alone) on the benchmark scenes.
+
+  Keys: proposals (100 rollouts at once), rollout (one rollout, the common case in evaluation),
+  first_proposals and first_rollout (the same per call over the first pass, which compiles),
+  shapely (one rollout of the per-rollout shapely reference, NAVSIM's algorithm).
+  """
   from drivefuture_jax.metrics.pdm import builder, reactive, scorer, toy_scene
+
+  if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+  from tests.metrics.reactive_reference import shapely_reference
 
   rng = np.random.default_rng(1)
   caches = [
@@ -91,11 +102,22 @@ def measure_reactive(repeats: int) -> float:
   lat = rng.uniform(-3, 4, 100)
   poses = np.stack([speeds[:, None] * t, lat[:, None] * np.minimum(t, 1.0), np.zeros((100, 8))], -1)
   states = [scorer.simulate_poses(c, poses) for c in caches]
-  reactive.simulate(caches[0], states[0])  # warm-up
+
+  def per_call(rows, rounds=1):
+    t0 = time.perf_counter()
+    for _ in range(rounds):
+      for c, s in zip(caches, states, strict=True):
+        reactive.simulate(c, s[rows])
+    return (time.perf_counter() - t0) / (rounds * len(caches)) * 1e3
+
+  # The first pass compiles a program per padded shape the scenes need (a few here).
+  out = {"first_proposals": per_call(slice(None)), "first_rollout": per_call(slice(0, 1))}
+  out["proposals"] = per_call(slice(None))
+  out["rollout"] = per_call(slice(0, 1), rounds=5)
   t0 = time.perf_counter()
-  for c, s in zip(caches, states, strict=True):
-    reactive.simulate(c, s)
-  return (time.perf_counter() - t0) / len(caches) * 1e3
+  shapely_reference(caches[0], states[0][:1])
+  out["shapely"] = (time.perf_counter() - t0) * 1e3
+  return out
 
 
 def _run_worker(source: Path, repeats: int) -> tuple[float, float]:
@@ -141,7 +163,13 @@ def main():
     print(score_ms, build_ms)
     return
   if args.reference is None:
-    print(f"reactive: {measure_reactive(args.repeats):.1f} ms per 100 proposals")
+    r = measure_reactive(args.repeats)
+    print(f"reactive: {r['proposals']:.1f} ms per 100 proposals, {r['rollout']:.1f} ms per rollout")
+    print(
+      f"reactive first pass (compiling): {r['first_proposals']:.0f} ms per 100 proposals, "
+      f"{r['first_rollout']:.0f} ms per rollout"
+    )
+    print(f"reactive vs per-rollout shapely reference: {r['shapely'] / r['rollout']:.1f}x")
     print(RESULT.format(*measure(args.repeats)))
     return
   with tempfile.TemporaryDirectory() as tmp:
