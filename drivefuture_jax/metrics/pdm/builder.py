@@ -111,7 +111,13 @@ def _raster(polygons, origin, size, resolution):
 
 
 def interpolate_agents(frames: list, num_steps: int):
-  """Interpolates 2 Hz agent frames to 10 Hz per track.
+  """Interpolates 2 Hz agent frames to 10 Hz per track (NAVSIM `_interpolate_gt_observation`).
+
+  Only the frames inside the horizon are read (9 for 4 s, 11 for 5 s). Each track is linearly
+  interpolated over the frames it appears in, gaps included, with its headings unwrapped, and
+  is present at the steps between its first and last sighting (`arange * 0.1` against
+  `arange * 0.5`, as NAVSIM compares them). A track seen in a single frame has no interval: it
+  is repeated as first seen at every step, before it appears too. Non-agents carry no velocity.
 
   Args:
     frames: AgentFrame per 2 Hz frame from t = 0.
@@ -120,6 +126,7 @@ def interpolate_agents(frames: list, num_steps: int):
   Returns:
     boxes (T, A, 5), velocity (T, A, 2), valid (T, A), class (A,), track ids (A,).
   """
+  frames = frames[: (num_steps - 1) // 5 + 1]
   ids, cls = [], []
   index = {}
   for f in frames:
@@ -141,34 +148,32 @@ def interpolate_agents(frames: list, num_steps: int):
       kb[i, j] = f.boxes
       kv[i, j] = f.velocity
       kp[i, j] = True
+  is_agent = np.asarray(cls, dtype=np.int64) < metric_cache.NUM_AGENT_CLASSES
+  kv[:, ~is_agent] = 0.0
+  frame_s = np.arange(nf, dtype=np.float64) * 0.5
+  step_s = np.arange(num_steps, dtype=np.float64) * 0.1
   boxes = np.zeros((num_steps, a, 5))
   vel = np.zeros((num_steps, a, 2))
   valid = np.zeros((num_steps, a), dtype=bool)
-  for t in range(num_steps):
-    i, r = divmod(t, 5)
-    if i >= nf:
-      break
-    if r == 0 or i + 1 >= nf:
-      both = kp[i] if r == 0 else np.zeros(a, dtype=bool)
-      boxes[t], vel[t], valid[t] = kb[i], kv[i], both
-      continue
-    w = r / 5.0
-    both = kp[i] & kp[i + 1]
-    b0, b1 = kb[i], kb[i + 1]
-    dh = simulation.normalize_angle(b1[:, 2] - b0[:, 2])
-    boxes[t] = b0 + w * (b1 - b0)
-    boxes[t, :, 2] = simulation.normalize_angle(b0[:, 2] + w * dh)
-    vel[t] = kv[i] + w * (kv[i + 1] - kv[i])
-    valid[t] = both
-  # Objects seen in a single frame that are not agents are static: keep them throughout.
-  single = kp.sum(0) == 1
-  static = single & (np.asarray(cls, dtype=np.int64) >= metric_cache.NUM_AGENT_CLASSES)
-  if static.any():
-    first = np.argmax(kp, axis=0)
-    for j in np.flatnonzero(static):
-      boxes[:, j] = kb[first[j], j]
-      vel[:, j] = 0.0
+  for j in range(a):
+    seen = np.flatnonzero(kp[:, j])
+    b, v = kb[seen, j], kv[seen, j]
+    boxes[:, j, 3:] = b[0, 3:]  # the first object's size
+    if len(seen) == 1:
+      boxes[:, j, :3] = b[0, :3]
+      vel[:, j] = v[0]
       valid[:, j] = True
+      continue
+    times = frame_s[seen]
+    inside = (times[0] <= step_s) & (step_s <= times[-1])
+    ts = step_s[inside]
+    heading = np.unwrap(b[:, 2])
+    for c, values in ((0, b[:, 0]), (1, b[:, 1]), (2, heading)):
+      boxes[inside, j, c] = np.interp(ts, times, values)
+    boxes[inside, j, 2] = simulation.normalize_angle(boxes[inside, j, 2])
+    for c in range(2):
+      vel[inside, j, c] = np.interp(ts, times, v[:, c])
+    valid[:, j] = inside
   return boxes, vel, valid, np.asarray(cls, dtype=np.int8), np.asarray(ids, dtype=str)
 
 
@@ -240,13 +245,20 @@ def build_metric_cache(
   frames = inputs.agents[inputs.current :]
   boxes, vel, valid, cls, ids = interpolate_agents(frames, num_steps)
   valid_raw = valid.copy()
-  # Log-replay traffic drops agents that overlap the ego at t = 0.
+  # Tracks in the current frame itself (single-frame tracks seen later are repeated from t = 0
+  # in the observation but are not in the log at t = 0): PDM-Closed and the reactive traffic
+  # start from these.
+  present0 = np.isin(ids, np.asarray(frames[0].track_ids, dtype=str)) if frames else valid[0]
+  overlap0 = np.zeros_like(present0)
   if boxes.shape[1]:
     from drivefuture_jax.metrics.pdm.submetrics import ego_coords
 
     ego_box = ego_coords(ego_state[None])[0, :4]
-    overlap = geometry.boxes_intersect(ego_box[None], geometry.box_corners(*boxes[0].T)) & valid[0]
-    valid[:, overlap] = False
+    overlap0 = geometry.boxes_intersect(ego_box[None], geometry.box_corners(*boxes[0].T)) & valid[0]
+  # v2's log-replay traffic drops agents that overlap the ego at t = 0; v1.1 scores against the
+  # cached observation as it is (`update_detections_tracks` keeps no collided tracks).
+  if version == "v2":
+    valid[:, overlap0] = False
 
   origin = ego_state[:2] - radius
   n_cells = int(np.ceil(2 * radius / resolution))
@@ -301,27 +313,33 @@ def build_metric_cache(
     red_light_ids=np.asarray(red_ids, dtype=str),
     centerline=centerline,
     agent_valid_raw=valid_raw,
-    **_idm_arrays(inputs, ego_state, boxes, vel, valid_raw, cls),
+    **_idm_arrays(inputs, ego_state, boxes, vel, present0, cls),
   )
   # PDM-Closed: IDM proposals scored against this cache with the plain (unfiltered) scorer.
   proposals = pdm_closed.idm_proposals(
-    centerline, ego_state, boxes[0], vel[0], valid[0], speed_limit=inputs.speed_limit
+    # PDM-Closed's own observation ignores the tracks the ego overlaps at t = 0 in both versions.
+    centerline,
+    ego_state,
+    boxes[0],
+    vel[0],
+    present0 & ~overlap0,
+    speed_limit=inputs.speed_limit,
   )
   draft = MetricCache(pdm_closed_poses=proposals[0], **kwargs)
-  best = _select_pdm_closed(draft, proposals)
+  best = _select_pdm_closed(pdm_closed_observation(draft, present0, overlap0), proposals)
   cache = MetricCache(pdm_closed_poses=proposals[best], **kwargs)
   cache.validate()
   return cache
 
 
-def _idm_arrays(inputs, ego_state, boxes, vel, valid_raw, cls) -> dict:
+def _idm_arrays(inputs, ego_state, boxes, vel, present0, cls) -> dict:
   """Reactive-traffic arrays from the lanes near the ego (`reactive.idm_arrays`)."""
   lanes = [p for p in inputs.map_polygons if p.kind in ("lane", "lane_connector")]
   inter = [p.polygon for p in inputs.map_polygons if p.kind == "intersection"]
   return reactive.idm_arrays(
     boxes[0],
     vel[0],
-    valid_raw[0],
+    present0,
     cls == OBJECT_CLASSES.index("vehicle"),
     ego_state,
     lanes,
@@ -331,20 +349,57 @@ def _idm_arrays(inputs, ego_state, boxes, vel, valid_raw, cls) -> dict:
   )
 
 
+def pdm_closed_observation(
+  cache: MetricCache, present0: np.ndarray, ignored0: np.ndarray, radius: float = 100.0
+) -> MetricCache:
+  """The cache with PDM-Closed's own observation in place of the logged future (`update`).
+
+  PDM-Closed sees only the current frame: agents move on at their current velocity, other
+  objects stand, both re-sampled every 0.2 s and held in between (`observation_sample_res=2`),
+  the red lights stay as they are now; objects farther than `radius` from the ego centre and
+  those the ego overlaps at t = 0 are left out.
+
+  Args:
+    cache: the metric cache (its t = 0 boxes and velocities).
+    present0: (A,) tracks in the current frame; ignored0: (A,) tracks the ego overlaps at t = 0.
+    radius: PDM-Closed's map radius.
+  """
+  from drivefuture_jax.metrics.pdm.submetrics import ego_coords
+
+  t = cache.agent_boxes.shape[0]
+  box0, vel0 = cache.agent_boxes[0], cache.agent_velocity[0]
+  moving = cache.agent_class < metric_cache.NUM_AGENT_CLASSES
+  vel0 = np.where(moving[:, None], vel0, 0.0)
+  centre = ego_coords(cache.ego_state[None])[0, 4]
+  near = np.hypot(*(box0[:, :2] - centre).T) <= radius
+  keep = present0 & ~ignored0 & near
+  held_s = (np.arange(t) // 2 * 2 * 0.1)[:, None, None]
+  boxes = np.broadcast_to(box0, (t,) + box0.shape).copy()
+  boxes[..., :2] += held_s * vel0
+  return dataclasses.replace(
+    cache,
+    agent_boxes=boxes,
+    agent_velocity=np.broadcast_to(vel0, (t,) + vel0.shape).copy(),
+    agent_valid=np.broadcast_to(keep, (t,) + keep.shape).copy(),
+    red_light_active=np.broadcast_to(cache.red_light_active[:1], cache.red_light_active.shape),
+  )
+
+
 def _select_pdm_closed(cache: MetricCache, proposals: np.ndarray) -> int:
-  """Index of the best IDM proposal under the PDM scorer (v1 config, as NAVSIM's default)."""
-  from drivefuture_jax.metrics.pdm import scorer, submetrics
+  """Index of the best IDM proposal under the default PDM scorer of the cache's version.
+
+  NAVSIM's PDM-Closed scores its 15 proposals against its own observation (see
+  `pdm_closed_observation`) with a default-config scorer: no human filter, HC = 1, EP
+  normalised over the proposals, EC left out.
+  """
+  from drivefuture_jax.metrics.pdm import scorer
 
   ref = proposals[:, :41]
   states = simulation.simulate(ref, np.broadcast_to(cache.ego_state, (len(ref), 11)))
-  cfg = scorer.ScorerConfig(version="v1" if cache.version == "v1" else "v2", human_filter="off")
+  cfg = scorer.ScorerConfig(version=cache.version, human_filter="off")
   m = scorer._score_rows(states, cache, cfg, history_rows=np.zeros(len(ref), dtype=bool))
-  prod, raw = m["multiplicative_metrics_prod"], m["raw_progress"]
-  masked = raw * prod
-  norm = masked.max()
-  ep = np.where(
-    norm > cfg.progress_distance_threshold, masked / max(norm, 1e-9), np.where(prod == 0, 0.0, 1.0)
+  masked = m["raw_progress"] * m["multiplicative_metrics_prod"]
+  m["ego_progress"] = scorer._normalise_progress(
+    m["raw_progress"], m["multiplicative_metrics_prod"], masked.max(), cfg
   )
-  comfort = submetrics.is_comfortable(states, center_acceleration=False)
-  weighted = (5 * ep + 5 * m["time_to_collision_within_bound"] + 2 * comfort) / 12
-  return int(np.argmax(prod * weighted))
+  return int(np.argmax(scorer._pdm_score_no_ec(m, cfg)))
