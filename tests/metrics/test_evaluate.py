@@ -131,6 +131,27 @@ def test_metric_cache_reused_and_route_centerline(world, test_split):
   assert dist.max() < 1.0, dist
 
 
+def test_metric_cache_of_an_older_format_is_refused_and_rebuilt(world, test_split):
+  from drivefuture_jax.metrics.pdm import metric_cache
+
+  _, paths = world
+  _, loader = test_split
+  token = loader.tokens[0]
+  report = caching.build_metric_caches(loader, version="v2", paths=paths, progress=False)
+  path = report.files[token]
+  # The same cache without its format stamp, as caches of format 1 were written.
+  with np.load(path) as data:
+    arrays = {k: data[k] for k in data.files if k != "format"}
+  np.savez_compressed(path, **arrays)
+  assert metric_cache.cache_format(path) == 1
+  with pytest.raises(ValueError, match=f"{token}.npz: metric cache of format 1.*rebuild"):
+    metric_cache.load_metric_cache(path)
+  again = caching.build_metric_caches(loader, version="v2", paths=paths, progress=False)
+  assert (again.stale, again.built, again.reused) == (1, 1, len(loader.tokens) - 1)
+  assert metric_cache.cache_format(path) == metric_cache.CACHE_FORMAT
+  assert again.load(token).token == token
+
+
 def test_route_correction_prepends_missing_start(world, test_split):
   _, paths = world
   _, loader = test_split

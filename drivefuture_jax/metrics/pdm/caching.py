@@ -14,6 +14,7 @@ import concurrent.futures
 import dataclasses
 import multiprocessing
 import os
+import zipfile
 from collections.abc import Iterable
 from pathlib import Path
 
@@ -30,7 +31,9 @@ from drivefuture_jax.data.scenes import (
 )
 from drivefuture_jax.metrics.pdm import builder, scene_inputs
 from drivefuture_jax.metrics.pdm.metric_cache import (
+  CACHE_FORMAT,
   MetricCache,
+  cache_format,
   load_metric_cache,
   save_metric_cache,
 )
@@ -60,6 +63,7 @@ class CacheReport:
     files: token -> cache file, for every token that has a cache now.
     failed: token -> reason, for tokens whose cache could not be built.
     built: caches written by this call; reused: caches found on disk.
+    stale: caches found on disk in an older format (rebuilt, counted in `built` too).
   """
 
   root: Path
@@ -67,6 +71,7 @@ class CacheReport:
   failed: dict[str, str] = dataclasses.field(default_factory=dict)
   built: int = 0
   reused: int = 0
+  stale: int = 0
 
   def load(self, token: str) -> MetricCache:
     """The cache of a token (raises KeyError naming the failure when it has none)."""
@@ -129,6 +134,14 @@ def _tasks(loader: SceneLoader, tokens: Iterable[str], scene_filter: SceneFilter
   return out
 
 
+def _current(path: Path) -> bool:
+  """Whether a cache file on disk is of this version's format (unreadable ones are rebuilt)."""
+  try:
+    return cache_format(path) == CACHE_FORMAT
+  except (OSError, ValueError, zipfile.BadZipFile):
+    return False
+
+
 def build_metric_caches(
   loader: SceneLoader,
   *,
@@ -167,10 +180,11 @@ def build_metric_caches(
   todo = []
   for token, (task, log) in tasks.items():
     path = cache_file(root, log if log is not None else synthetic_logs[token], token)
-    if path.is_file() and not force:
+    if path.is_file() and not force and _current(path):
       report.files[token] = path
       report.reused += 1
     else:
+      report.stale += path.is_file() and not force
       todo.append((token, task, path))
   bar = tqdm(total=len(todo), desc=f"metric cache {version}", disable=not progress or not todo)
 

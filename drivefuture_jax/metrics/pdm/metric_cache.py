@@ -159,6 +159,20 @@ _SCALARS = ("token", "log_name", "version", "scene_type", "timestamp_us")
 _RASTERS = ("lanes", "drivable")
 _RASTER_FIELDS = ("edges", "bbox", "origin", "resolution", "interior", "boundary")
 
+CACHE_FORMAT = 2
+"""Version of what a cache holds; caches of another format are rebuilt (`cache_format`).
+
+1: caches without a format stamp. 2: NAVSIM's observation rules (tracks interpolated across
+gaps, single sightings repeated for every class, v1 keeps agents overlapping the ego at t = 0),
+PDM-Closed scored against its own observation, reactive paths as nuPlan builds them.
+"""
+
+
+def cache_format(path: str | os.PathLike) -> int:
+  """The format stamp of a cache file (1 when it has none), reading only that entry."""
+  with np.load(path, allow_pickle=False) as data:
+    return int(data["format"]) if "format" in data.files else 1
+
 
 def save_metric_cache(cache: MetricCache, path: str | os.PathLike) -> None:
   """Writes a cache to a compressed .npz (atomically, via a temporary file).
@@ -167,7 +181,7 @@ def save_metric_cache(cache: MetricCache, path: str | os.PathLike) -> None:
     cache: the cache.
     path: destination file, conventionally `<root>/<log_name>/<token>.npz`.
   """
-  arrays = {}
+  arrays = {"format": np.asarray(CACHE_FORMAT)}
   for f in dataclasses.fields(cache):
     value = getattr(cache, f.name)
     if value is None:
@@ -195,6 +209,12 @@ def load_metric_cache(path: str | os.PathLike) -> MetricCache:
       values = {k: data[k] for k in data.files}
   except (OSError, zipfile.BadZipFile, ValueError) as e:
     raise ValueError(f"{path}: not a readable metric cache ({e}); delete it and rebuild") from e
+  found = int(values["format"]) if "format" in values else 1
+  if found != CACHE_FORMAT:
+    raise ValueError(
+      f"{path}: metric cache of format {found}, this version reads format {CACHE_FORMAT}; "
+      "rebuild it (evaluate.py and build_metric_caches rebuild stale caches themselves)"
+    )
   kwargs = {}
   try:
     for f in dataclasses.fields(MetricCache):
