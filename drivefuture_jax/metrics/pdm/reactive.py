@@ -740,7 +740,9 @@ def _run(cache, idm, ego_states, config):
       width=pad(width, (n_pad,)),
       target=pad(target, (n_pad,), 1.0),
     )
-    with jax.enable_x64(True):
+    # The scorer is host code: small sequential updates run best on the CPU, whatever the default
+    # device of the process.
+    with jax.enable_x64(True), jax.default_device(jax.devices("cpu")[0]):
       out = _rollouts(
         ego,
         np.int32(n),
