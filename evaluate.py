@@ -82,7 +82,10 @@ def main(argv: list[str] | None = None) -> int:
   if len(sources) != 1 and not (set(sources) == {"workdir", "checkpoint"}):
     parser.error("give exactly one of --predictions, --workdir/--checkpoint, --baseline")
   from drivefuture_jax.training.checkpointing import CheckpointError
+  from drivefuture_jax.training.compile_cache import enable_compilation_cache
 
+  # Planners and the reactive traffic of two-stage scoring are jitted: reuse their programs.
+  enable_compilation_cache()
   try:
     if args.predictions is not None:
       if args.output is None:
@@ -106,9 +109,7 @@ def _run_planner(args, overrides) -> dict:
   from drivefuture_jax.evaluation import evaluate as evaluate_planner
   from drivefuture_jax.evaluation import resolve_checkpoint
   from drivefuture_jax.metrics.pdm.caching import default_workers
-  from drivefuture_jax.training.compile_cache import enable_compilation_cache
 
-  enable_compilation_cache()
   config = _config(args, overrides)
   name = f"{pathlib.Path(str(args.split)).stem}_{args.metric}"
   output = args.output

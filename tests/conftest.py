@@ -1,5 +1,6 @@
 """Shared fixtures: the demo config shrunk further, so whole models compile in seconds on CPU."""
 
+import os
 import pathlib
 
 import jax
@@ -15,6 +16,8 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 # Tests build the same small programs many times (a model per test module, a train step per
 # run); XLA's persistent cache turns every compile after the first into a disk read.
 jax.config.update("jax_compilation_cache_dir", str(ROOT / ".jax_cache"))
+# Entry points called in-process or as subprocesses enable the cache themselves: the same folder.
+os.environ.setdefault("DRIVEFUTURE_JAX_CACHE", str(ROOT / ".jax_cache"))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 
