@@ -20,6 +20,7 @@ from drivefuture_jax.metrics.pdm.reactive import (
   MODE_REPLAY,
   ReactiveConfig,
   _arc,
+  _simplify,
 )
 from drivefuture_jax.metrics.pdm.simulation import PACIFICA
 
@@ -121,28 +122,6 @@ def _pose_at(paths, cum, s):
   # InterpolatedPath interpolates the unwrapped heading, i.e. the short way between vertices.
   dh = (p1[..., 2] - p0[..., 2] + np.pi) % (2 * np.pi) - np.pi
   return np.concatenate([xy, (p0[..., 2] + w * dh)[..., None]], -1)
-
-
-def _simplify(xy: np.ndarray, tol: float) -> np.ndarray:
-  """Indices of the Douglas-Peucker simplification of a polyline (M, 2) to within tol."""
-  keep = np.zeros(len(xy), dtype=bool)
-  keep[[0, -1]] = True
-  stack = [(0, len(xy) - 1)]
-  while stack:
-    i, j = stack.pop()
-    if j <= i + 1:
-      continue
-    a, b = xy[i], xy[j]
-    ab = b - a
-    pts = xy[i + 1 : j]
-    l2 = float(ab @ ab)
-    t = np.clip(((pts - a) @ ab) / l2, 0.0, 1.0) if l2 > 0 else np.zeros(len(pts))
-    d = np.linalg.norm(pts - (a + t[:, None] * ab), axis=-1)
-    k = int(np.argmax(d))
-    if d[k] > tol:
-      keep[i + 1 + k] = True
-      stack += [(i, i + 1 + k), (i + 1 + k, j)]
-  return np.flatnonzero(keep)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -303,7 +282,7 @@ def _points_to_polyline(pts, a, b):
   return np.linalg.norm(pts[:, None] - (a[None] + t[..., None] * ab[None]), axis=-1).min(-1)
 
 
-def sequential_numpy(cache, ego_states: np.ndarray, config: ReactiveConfig = ReactiveConfig()):
+def sequential_numpy(cache, ego_states: np.ndarray, config: ReactiveConfig = C):
   """Reactive traffic for each ego rollout (`reactive.simulate`'s results).
 
   Args:
