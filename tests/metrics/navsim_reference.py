@@ -16,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+import shapely
 from scipy.signal import savgol_filter
 from shapely.geometry import LineString, Point, Polygon
 from shapely.strtree import STRtree
@@ -398,10 +399,12 @@ def collision_type(state, ego_poly: Polygon, obj: TrackedObject, obj_poly: Polyg
 def ego_areas(scene: Scene, coords: np.ndarray) -> np.ndarray:
   """(T, 3) multiple_lanes, non_drivable_area, oncoming_traffic flags."""
   out = np.zeros((len(coords), 3), dtype=bool)
-  for t, pts in enumerate(coords):
-    inside = np.array(
-      [[poly.contains(Point(p)) for p in pts] for poly in scene.map_polygons], dtype=bool
-    ).reshape(len(scene.map_polygons), 5)
+  # `contains_xy` is `poly.contains(Point(p))` for many points at once.
+  xs, ys = coords[..., 0].reshape(-1), coords[..., 1].reshape(-1)
+  contained = np.array([shapely.contains_xy(poly, xs, ys) for poly in scene.map_polygons])
+  contained = contained.reshape(len(scene.map_polygons), len(coords), 5)
+  for t in range(len(coords)):
+    inside = contained[:, t]
     corners, centre = inside[:, :4], inside[:, 4]
     lane_counts = corners[scene.lane_idx].sum(-1)
     out[t, 0] = (lane_counts > 0).sum() > 1 and np.all(lane_counts != 4)
