@@ -209,6 +209,7 @@ def test_cli_end_to_end_and_resume(world, test_split, tmp_path, monkeypatch):
   assert sorted(r["token"] for r in rows) == sorted(loader.tokens)
   summary = json.loads((out / "summary.json").read_text())
   assert summary["valid"] == len(loader.tokens) and summary["failed"] == 0
+  assert set(summary["metric_cache"]) == {"root", "built", "reused", "rebuilt_stale"}
   # EC pairs each token with the previous frame of its log: only a log's first token lacks it.
   assert sum(r["two_frame_extended_comfort"] == "" for r in rows) == 1
 

@@ -330,6 +330,7 @@ def score_predictions(
     "root": str(report.root),
     "built": report.built,
     "reused": report.reused,
+    "rebuilt_stale": report.stale,
   }
   summary["failed_tokens"] = {
     t: report.failed.get(t, "no prediction") for t in summary.pop("_failed")
