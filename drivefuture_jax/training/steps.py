@@ -79,7 +79,7 @@ def make_train_step(
       ema = jax.tree.map(lambda e, p: d * e + (1 - d) * p, ema, params)
     metrics = dict(
       metrics,
-      grad_norm=optax.global_norm(grads),
+      grad_norm=optax.tree_utils.tree_norm(grads),
       lr=lr_schedule(state.step // step_cfg.grad_accum),
       epoch=epoch,
     )
