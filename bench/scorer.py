@@ -5,7 +5,9 @@ Scenes are synthetic straight roads with a few agents and a red light. Run:
 `reactive: <ms> ms per 100 proposals, <ms> ms per rollout` (the reactive IDM traffic of two-stage
 scoring, about 20 simulated vehicles, steady state), the same over the first pass (which
 compiles), the speed-up over the per-rollout shapely reference of the tests (NAVSIM's algorithm,
-one rollout) and then, as the last line,
+one rollout), `reactive curved: <ms> ms per 100 proposals, <ms> ms per rollout` (7 vehicles on
+circular arcs with a vertex every metre, as the lane connectors of intersections, about 100 path
+segments each) and then, as the last line,
 `scorer: <ms> ms per 100 proposals, <ms> ms per scene cache`.
 
 `--reference [REV]` also times the scorer as of git revision REV (default: the last revision
@@ -120,6 +122,88 @@ def measure_reactive(repeats: int) -> dict[str, float]:
   return out
 
 
+def _curved_cache(rng, token):
+  """Synthetic cache: 7 IDM vehicles on 3 crossing arcs of 100 m with a vertex every metre."""
+  import types
+
+  from drivefuture_jax.metrics.pdm import reactive
+
+  lanes = []
+  for _ in range(3):
+    radius = rng.uniform(25, 60) * rng.choice([-1.0, 1.0])
+    h0 = rng.uniform(-np.pi, np.pi)
+    h = h0 + (np.arange(0.0, 101.0, 1.0) - 50.0) / radius
+    c = rng.uniform(-8, 8, 2)
+    lanes.append(
+      np.stack(
+        [c[0] + radius * (np.sin(h) - np.sin(h0)), c[1] - radius * (np.cos(h) - np.cos(h0)), h], -1
+      )
+    )
+  boxes, paths, prog, speed = [], [], [], []
+  for k in range(7):
+    lane = lanes[k % 3]
+    cum = reactive._arc(lane[:, :2])
+    s = rng.uniform(20, 90)
+    boxes.append([*(np.interp(s, cum, lane[:, j]) for j in range(3)), 4.5, 2.0])
+    paths.append(lane)
+    prog.append(s)
+    speed.append(rng.uniform(0, 12))
+  a = len(boxes)
+  boxes = np.array(boxes)
+  return types.SimpleNamespace(
+    token=token,
+    idm_mode=np.full(a, reactive.MODE_IDM, dtype=np.int8),
+    idm_path=np.stack(paths),
+    idm_path_length=np.array([reactive._arc(p[:, :2])[-1] for p in paths]),
+    idm_progress=np.array(prog),
+    idm_speed=np.array(speed),
+    idm_target_velocity=np.full(a, 10.0),
+    idm_box=boxes,
+    idm_parked=np.zeros(a, dtype=bool),
+    agent_boxes=np.broadcast_to(boxes, (41, a, 5)).copy(),
+    agent_velocity=np.zeros((41, a, 2)),
+    agent_valid_raw=np.ones((41, a), dtype=bool),
+  )
+
+
+def measure_reactive_curved(repeats: int) -> dict[str, float]:
+  """Timings in ms of `reactive.simulate` on curved lanes (`_curved_cache`), steady state.
+
+  Keys: proposals (100 rollouts at once), rollout (one rollout), first (the first call, which
+  compiles).
+  """
+  from drivefuture_jax.metrics.pdm import reactive
+
+  rng = np.random.default_rng(2)
+  caches = [_curved_cache(rng, f"{i:016x}") for i in range(repeats)]
+  t = np.arange(41) * 0.1
+  heading = rng.uniform(-np.pi, np.pi, 100)
+  speed = rng.uniform(0, 8, 100)
+  start = rng.uniform(-15, 15, (100, 2))
+  states = np.zeros((100, 41, 11))
+  states[..., 0] = start[:, :1] + (speed * np.cos(heading))[:, None] * t
+  states[..., 1] = start[:, 1:] + (speed * np.sin(heading))[:, None] * t
+  states[..., 2] = heading[:, None]
+  states[..., 3] = speed[:, None]
+
+  def per_call(rows, rounds=1):
+    t0 = time.perf_counter()
+    for _ in range(rounds):
+      for c in caches:
+        reactive.simulate(c, states[rows])
+    return (time.perf_counter() - t0) / (rounds * len(caches)) * 1e3
+
+  t0 = time.perf_counter()
+  reactive.simulate(caches[0], states)
+  reactive.simulate(caches[0], states[:1])
+  out = {"first": (time.perf_counter() - t0) * 1e3}
+  per_call(slice(None))
+  per_call(slice(0, 1))
+  out["proposals"] = per_call(slice(None))
+  out["rollout"] = per_call(slice(0, 1), rounds=3)
+  return out
+
+
 def _run_worker(source: Path, repeats: int) -> tuple[float, float]:
   """Runs `measure` in a fresh interpreter that imports `drivefuture_jax` from `source`."""
   env = dict(os.environ, PYTHONPATH=str(source))
@@ -170,6 +254,11 @@ def main():
       f"{r['first_rollout']:.0f} ms per rollout"
     )
     print(f"reactive vs per-rollout shapely reference: {r['shapely'] / r['rollout']:.1f}x")
+    r = measure_reactive_curved(args.repeats)
+    print(
+      f"reactive curved: {r['proposals']:.1f} ms per 100 proposals, {r['rollout']:.1f} ms per "
+      f"rollout (first calls, compiling: {r['first']:.0f} ms)"
+    )
     print(RESULT.format(*measure(args.repeats)))
     return
   with tempfile.TemporaryDirectory() as tmp:

@@ -267,25 +267,25 @@ def _random_states(rng, r, t=41):
   return states
 
 
-def _curved_lane(rng):
-  """Circular arc of 100 m through a random point near the origin, a vertex every 4 m."""
+def _curved_lane(rng, spacing=4.0):
+  """Circular arc of 100 m through a random point near the origin, a vertex every spacing m."""
   radius = rng.uniform(25, 60) * rng.choice([-1.0, 1.0])
   h0 = rng.uniform(-np.pi, np.pi)
-  h = h0 + (np.arange(0.0, 101.0, 4.0) - 50.0) / radius
+  h = h0 + (np.arange(0.0, 100.0 + spacing / 2, spacing) - 50.0) / radius
   c = rng.uniform(-8, 8, 2)
   x = c[0] + radius * (np.sin(h) - np.sin(h0))
   y = c[1] - radius * (np.cos(h) - np.cos(h0))
   return np.stack([x, y, h], -1)
 
 
-def _random_cache(rng, curved=False):
+def _random_cache(rng, curved=False, spacing=4.0):
   """Lanes at random angles through a common region (straight or curved), vehicles on them."""
   import types
 
   lanes = []
   for _ in range(3):
     if curved:
-      lanes.append(_curved_lane(rng))
+      lanes.append(_curved_lane(rng, spacing))
       continue
     ang = rng.uniform(-np.pi, np.pi)
     c = rng.uniform(-8, 8, 2)
@@ -354,6 +354,24 @@ def test_simulate_equals_sequential_numpy_on_random_scenes(seed):
     cache = _random_cache(rng, curved=curved)
     states = _random_states(rng, 3)
     _assert_same(reactive.simulate(cache, states), sequential_numpy(cache, states))
+
+
+def test_simulate_equals_references_on_densely_curved_lanes():
+  # A vertex every metre, as lane connectors in intersections: about 100 path segments each, so
+  # footprints span many segments and the segment-pair pruning decides most tests.
+  rng = np.random.default_rng(11)
+  cache = _random_cache(rng, curved=True, spacing=1.0)
+  cum = np.stack([reactive._arc(p[:, :2]) for p in cache.idm_path])
+  assert (reactive._segments(cache.idm_path, cum).count > 60).all()
+  states = _random_states(rng, 2)
+  got = reactive.simulate(cache, states)
+  _assert_same(got, sequential_numpy(cache, states))
+  ref = shapely_reference(cache, states[:1])
+  for step, agents in enumerate(ref[0][1:], start=1):
+    assert set(np.flatnonzero(got[2][0, step])) == set(agents), step
+    for i, (x, y, _, v) in agents.items():
+      np.testing.assert_allclose(got[0][0, step, i, :2], [x, y], atol=1e-6, err_msg=str(step))
+      np.testing.assert_allclose(np.hypot(*got[1][0, step, i]), v, atol=1e-6)
 
 
 def test_simulate_equals_sequential_numpy_with_parked_and_pedestrians():

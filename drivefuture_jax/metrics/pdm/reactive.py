@@ -49,7 +49,12 @@ resolved towards the lowest agent index, then the ego (the occupancy map's inser
 The map work happens once in `idm_arrays` at cache build time. `simulate` runs one jitted float64
 XLA program (`_rollouts`): a scan over the steps holding a loop over the vehicles (in order, as
 NAVSIM), each update vectorised over the R ego rollouts. Each vehicle tests only the ego and the
-vehicles whose paths ever come within reach of its corridor (a static list, padded and masked).
+vehicles whose paths ever come within reach of its corridor (a static list, padded and masked),
+and on paths of many segments (curved lanes) each footprint segment only the corridor segments
+whose buffers can touch it (static lists of segment pairs, pruned by bounding boxes, then exact
+segment distances), so the tests grow with the segments, not segments x segments. Distances are
+measured to the first two candidates meeting the corridor, to all only in the rare steps where a
+rollout has more; both are exact.
 A projected footprint occupies a window of W consecutive path segments, W bounded by the longest
 footprint (speeds never exceed max(initial, target + one step of acceleration)); a run whose
 footprint needed more is redone with twice the window, so the bound only decides speed. Vehicle
@@ -79,6 +84,7 @@ MODE_OFF_PATH = 2  # vehicle without a path (replayed standing or dropped)
 GEOMETRY_TOLERANCE = 0.01  # m, path simplification of the buffered corridors and footprints
 HEADING_LOOKAHEAD = 0.5  # m, `NuPlanPolylineMapObject` distance_for_heading_estimation
 _EPS = 1e-9
+_FEW_LEADERS = 2  # candidates meeting a corridor whose distances a rollout measures alone
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -334,39 +340,59 @@ def _segments(paths: np.ndarray, cum: np.ndarray) -> _Segments:
   return _Segments(a, ab, u, norm, lo, hi, count, first_hi, last_lo)
 
 
-def _points_to_segments(pts, a, b):
-  """Distances (..., P, S) of points (..., P, 2) to segments a-b (..., S, 2)."""
+def _point_segment_distance(p, a, b):
+  """Distances (...) of points p to segments a-b (..., 2 each)."""
   ab = b - a
-  l2 = np.maximum((ab**2).sum(-1), 1e-300)[..., None, :]
-  rel = pts[..., :, None, :] - a[..., None, :, :]
-  t = np.clip((rel * ab[..., None, :, :]).sum(-1) / l2, 0.0, 1.0)
-  return np.linalg.norm(rel - t[..., None] * ab[..., None, :, :], axis=-1)
+  l2 = np.maximum((ab**2).sum(-1), 1e-300)
+  rel = p - a
+  t = np.clip((rel * ab).sum(-1) / l2, 0.0, 1.0)
+  return np.linalg.norm(rel - t[..., None] * ab, axis=-1)
 
 
 def _candidates(seg: _Segments, reach: np.ndarray, width: np.ndarray, centre: np.ndarray):
-  """(N, N) whether vehicle j's occupancy can ever meet vehicle i's corridor (row i)."""
+  """Which vehicles can meet which corridors, and which segment pairs can meet at all.
+
+  Returns:
+    near (N, N): whether vehicle j's occupancy can ever meet vehicle i's corridor (row i);
+    pairs (Q, 4) int rows (i, j, s, t): segment s of i's path and segment t of j's path whose
+    buffers (by the widths / 2) can touch. Corridor pieces and footprint pieces lie in these
+    buffers, so no other pair of pieces intersects.
+  """
   n, s = seg.lo.shape
   on = np.arange(s)[None] < seg.count[:, None]  # (N, S)
   a, b = seg.a, seg.a + seg.ab
-  pts = np.concatenate([a, b, centre[:, None, :2]], 1)  # (N, 2S + 1, 2)
-  pts_on = np.concatenate([on, on, np.ones((n, 1), dtype=bool)], 1)
+  # Axis-aligned bounds of the segments: their gap bounds the Euclidean distance from below.
+  box_lo = np.where(on[..., None], np.minimum(a, b), np.inf)
+  box_hi = np.where(on[..., None], np.maximum(a, b), -np.inf)
+  # Margin: boxes sit on the unsimplified path, within the tolerance of these segments.
+  limit = width[:, None] / 2 + reach[None] + 2 * GEOMETRY_TOLERANCE  # (N, N)
   near = np.zeros((n, n), dtype=bool)
-  for i in range(n):
-    ci = seg.count[i]
-    a_i, b_i = a[i, :ci], b[i, :ci]
-    d_pts = np.where(pts_on, _points_to_segments(pts, a_i, b_i).min(-1), np.inf).min(-1)
-    ends = np.concatenate([a_i, b_i])  # (2 ci, 2)
-    d_rev = _points_to_segments(np.broadcast_to(ends, (n, *ends.shape)), a, b)  # (N, 2 ci, S)
-    d_rev = np.where(on[:, None], d_rev, np.inf).min((1, 2))
-    crossing = geometry.segments_intersect(
-      a_i[None, :, None], b_i[None, :, None], a[:, None], b[:, None]
+  pairs = []
+  # Rows of vehicles i per pass: all at once for short paths, bounded memory for long ones.
+  step = max(1, (1 << 20) // max(n * s * s, 1))
+  for i0 in range(0, n, step):
+    rows = slice(i0, min(i0 + step, n))
+    gap = np.maximum(
+      box_lo[None, None] - box_hi[rows, :, None, None],
+      box_lo[rows, :, None, None] - box_hi[None, None],
+    ).max(-1)  # (I, S, N, S)
+    ii, ss, jj, tt = np.nonzero(gap <= limit[rows][:, None, :, None])
+    ii += i0
+    a_i, b_i, a_j, b_j = a[ii, ss], b[ii, ss], a[jj, tt], b[jj, tt]
+    d = np.minimum(
+      np.minimum(_point_segment_distance(a_j, a_i, b_i), _point_segment_distance(b_j, a_i, b_i)),
+      np.minimum(_point_segment_distance(a_i, a_j, b_j), _point_segment_distance(b_i, a_j, b_j)),
     )
-    crossing = (crossing & on[:, None]).any((1, 2))
-    gap = np.where(crossing, 0.0, np.minimum(d_pts, d_rev))
-    # Margin: boxes sit on the unsimplified path, within the tolerance of these segments.
-    near[i] = gap <= width[i] / 2 + reach + 2 * GEOMETRY_TOLERANCE
-    near[i, i] = False
-  return near
+    d = np.where(geometry.segments_intersect(a_i, b_i, a_j, b_j), 0.0, d)
+    gap_ij = np.full((n, n), np.inf)
+    np.minimum.at(gap_ij, (ii, jj), d)
+    d_centre = _point_segment_distance(centre[None, :, None, :2], a[rows, None], b[rows, None])
+    d_centre = np.where(on[rows, None], d_centre, np.inf).min(-1)  # (I, N)
+    near[rows] = np.minimum(gap_ij[rows], d_centre) <= limit[rows]
+    touch = (d <= width[ii] / 2 + width[jj] / 2 + 1e-6) & near[ii, jj] & (ii != jj)
+    pairs.append(np.stack([ii[touch], jj[touch], ss[touch], tt[touch]], -1))
+  np.fill_diagonal(near, False)
+  return near, np.concatenate(pairs).astype(np.int64)
 
 
 def _window(seg: _Segments, reach_ahead: np.ndarray) -> int:
@@ -495,7 +521,7 @@ def _pose_at(path, cum, s, m):
 
 
 @functools.partial(jax.jit, static_argnames=("config", "window"))
-def _rollouts(ego, n, m, v0, prog0, box0, paths, cum, seg, cand, cand_on, *, config, window):
+def _rollouts(ego, n, m, v0, prog0, box0, paths, cum, seg, cand, cand_on, meets, *, config, window):
   """Steps 1 ... T - 1 of the IDM vehicles for each rollout.
 
   Args:
@@ -506,6 +532,8 @@ def _rollouts(ego, n, m, v0, prog0, box0, paths, cum, seg, cand, cand_on, *, con
     seg: dict of per-vehicle arrays: segment a, ab, u (NP, S + window + 1, 2), norm, lo, hi
       (NP, S + window + 1), end, first_hi, last_lo, length, width, target (NP,).
     cand: (NP, K) occupancy slots each vehicle tests (NP is the ego), cand_on (NP, K).
+    meets: (NP, K, S + window + 1, L) for each candidate slot and segment of its path the
+      segments of the vehicle's corridor that can meet it (S: none).
     window: footprint segments stored per vehicle (W).
 
   Returns:
@@ -528,13 +556,14 @@ def _rollouts(ego, n, m, v0, prog0, box0, paths, cum, seg, cand, cand_on, *, con
   real = jnp.arange(n_pad + 1) < n
   occ_on = jnp.zeros((n_pad + 1, r, 1 + window), dtype=bool)
   occ_on = occ_on.at[:, :, 0].set((real | (jnp.arange(n_pad + 1) == n_pad))[:, None])
+  occ_w0 = jnp.zeros((n_pad + 1, r), dtype=jnp.int32)  # path segment of footprint piece 1
   active = jnp.broadcast_to(real[:n_pad, None], (n_pad, r))
   prog = jnp.broadcast_to(prog0[:, None], (n_pad, r))
   v = jnp.broadcast_to(v0[:, None], (n_pad, r))
   win = jnp.arange(window)
 
   def vehicle(i, carry, e, ego_speed, active):
-    prog, v, pose, occ, occ_on, overflow = carry
+    prog, v, pose, occ, occ_on, occ_w0, overflow = carry
     at = functools.partial(lax.dynamic_index_in_dim, index=i, keepdims=False)
     sg = {k: at(x) for k, x in seg.items()}
     live, p_i, v_i, own, own_on = at(active), at(prog), at(v), at(occ), at(occ_on)
@@ -556,13 +585,46 @@ def _rollouts(ego, n, m, v0, prog0, box0, paths, cum, seg, cand, cand_on, *, con
     slots = at(cand)
     other = occ[slots]  # (K, R, P, 6)
     other_on = occ_on[slots] & at(cand_on)[:, None, None]
-    meet = _rects_intersect(corridor[None, :, :, None], other[:, :, None])  # (K, R, S, P)
-    hit = (meet & cor_on[None, :, :, None] & other_on[:, :, None]).any((-1, -2))  # (K, R)
-    d = _rects_distance(own[None, :, :, None], other[:, :, None])  # (K, R, P, P)
-    ok = own_on[None, :, :, None] & other_on[:, :, None]
-    dist = jnp.where(hit, jnp.where(ok, d, jnp.inf).min((-1, -2)), jnp.inf)
+    n_list = meets.shape[-1]
+    if n_list < n_seg:
+      meet = _rects_intersect(corridor[None], other[:, :, :1])  # (K, R, S): the boxes
+      hit = (meet & cor_on[None] & other_on[:, :, :1]).any(-1)  # (K, R)
+      # Footprint pieces meet only the corridor segments listed for their path segment.
+      seg_of = jnp.minimum(occ_w0[slots][..., None] + win, meets.shape[2] - 1)  # (K, R, W)
+      tab = at(meets)  # (K, S + W + 1, L)
+      near_seg = tab[jnp.arange(tab.shape[0])[:, None, None], seg_of]  # (K, R, W, L)
+      corridor = jnp.concatenate([corridor, jnp.zeros_like(corridor[:, :1])], 1)
+      cor_on = jnp.concatenate([cor_on, jnp.zeros_like(cor_on[:, :1])], 1)
+      pick = (rows[None, :, None, None], near_seg)
+      meet = _rects_intersect(corridor[pick], other[:, :, 1:, None])  # (K, R, W, L)
+      hit |= (meet & cor_on[pick] & other_on[:, :, 1:, None]).any((-1, -2))
+    else:  # few segments (straight roads): every pair costs less than the lookups
+      meet = _rects_intersect(corridor[None, :, :, None], other[:, :, None])  # (K, R, S, P)
+      hit = (meet & cor_on[None, :, :, None] & other_on[:, :, None]).any((-1, -2))  # (K, R)
+
+    def nearest(sel=None):
+      """Nearest hit candidate among the slot positions sel (H, R), ascending (default all)."""
+      if sel is None:
+        o, o_on, o_hit = other, other_on, hit
+      else:
+        o, o_on, o_hit = other[sel, rows], other_on[sel, rows], hit[sel, rows]
+      d = _rects_distance(own[None, :, :, None], o[:, :, None])  # (H, R, P, P)
+      ok = own_on[None, :, :, None] & o_on[:, :, None]
+      dist = jnp.where(o_hit, jnp.where(ok, d, jnp.inf).min((-1, -2)), jnp.inf)
+      h = jnp.argmin(dist, axis=0)  # the lowest slot among equally near ones
+      return (h.astype(jnp.int32) if sel is None else sel[h, rows]), dist[h, rows]
+
+    n_slots = slots.shape[0]
+    if window >= 4 and n_slots > _FEW_LEADERS:
+      # Distances only matter for candidates meeting the corridor, rarely more than a few:
+      # those are measured alone, all K only when a rollout has more.
+      first_hits = jnp.argsort(~hit, axis=0, stable=True)[:_FEW_LEADERS].astype(jnp.int32)
+      jj, lead_dist = lax.cond(
+        (hit.sum(0) > _FEW_LEADERS).any(), nearest, lambda: nearest(first_hits)
+      )
+    else:  # short footprints: all K distances cost less than the selection
+      jj, lead_dist = nearest()
     has_lead = hit.any(0)
-    jj = jnp.argmin(dist, axis=0)  # the lowest slot among equally near ones
     lead_slot = slots[jj]
     is_ego = lead_slot == n_pad
     js = jnp.minimum(lead_slot, n_pad - 1)
@@ -570,7 +632,7 @@ def _rollouts(ego, n, m, v0, prog0, box0, paths, cum, seg, cand, cand_on, *, con
     lead_speed = jnp.where(is_ego, ego_speed, v[js, rows])
     lead_head = jnp.where(is_ego, e[:, 2], pose[js, rows, 2])
     lead_v = jnp.where(has_lead, lead_speed * jnp.cos(lead_head - head), 0.0)
-    gap = jnp.where(has_lead, dist[jj, rows], sg["end"] - p_i)
+    gap = jnp.where(has_lead, lead_dist, sg["end"] - p_i)
     rear = jnp.where(has_lead, 0.0, sg["length"] / 2)
     s_star = c.min_gap_to_lead_agent + v_i * c.headway_time + v_i * (v_i - lead_v) / approach
     s_alpha = jnp.maximum(gap - rear, c.min_gap_to_lead_agent)
@@ -605,11 +667,12 @@ def _rollouts(ego, n, m, v0, prog0, box0, paths, cum, seg, cand, cand_on, *, con
       put(pose, pose_i),
       put(occ, occ_i),
       put(occ_on, on_i),
+      put(occ_w0, w0.astype(occ_w0.dtype)),
       overflow,
     )
 
   def step(carry, e):
-    prog, v, pose, occ, occ_on, active, overflow = carry
+    prog, v, pose, occ, occ_on, occ_w0, active, overflow = carry
     # NAVSIM builds this ego footprint with the rear axle as the box centre.
     occ = occ.at[n_pad, :, 0].set(_box_rect(e[:, :3], PACIFICA.length, PACIFICA.width))
     far = jnp.hypot(pose[..., 0] - e[None, :, 0], pose[..., 1] - e[None, :, 1]) > c.radius
@@ -617,12 +680,12 @@ def _rollouts(ego, n, m, v0, prog0, box0, paths, cum, seg, cand, cand_on, *, con
     occ_on = occ_on.at[:n_pad].set(occ_on[:n_pad] & active[..., None])
     ego_speed = jnp.hypot(e[:, 3], e[:, 4])
     body = functools.partial(vehicle, e=e, ego_speed=ego_speed, active=active)
-    prog, v, pose, occ, occ_on, overflow = lax.fori_loop(
-      0, n, body, (prog, v, pose, occ, occ_on, overflow)
+    prog, v, pose, occ, occ_on, occ_w0, overflow = lax.fori_loop(
+      0, n, body, (prog, v, pose, occ, occ_on, occ_w0, overflow)
     )
-    return (prog, v, pose, occ, occ_on, active, overflow), (pose, v, active)
+    return (prog, v, pose, occ, occ_on, occ_w0, active, overflow), (pose, v, active)
 
-  init = (prog, v, pose, occ, occ_on, active, jnp.zeros((), dtype=bool))
+  init = (prog, v, pose, occ, occ_on, occ_w0, active, jnp.zeros((), dtype=bool))
   carry, out = lax.scan(step, init, ego[:-1])
   return (*out, carry[-1])
 
@@ -696,7 +759,7 @@ def _run(cache, idm, ego_states, config):
   seg = _segments(paths, cum)
   # Farthest any point of a vehicle's occupancy gets from its path: box corners or the buffer.
   reach = np.maximum(np.hypot(length / 2, width / 2), width / 2)
-  near = _candidates(seg, reach, width, cache.idm_box[idm])
+  near, pairs = _candidates(seg, reach, width, cache.idm_box[idm])
   speed0 = cache.idm_speed[idm]
   target = cache.idm_target_velocity[idm]
   # Speeds never exceed max(initial, target + one step of acceleration) under IDM.
@@ -709,11 +772,23 @@ def _run(cache, idm, ego_states, config):
   r_pad = _rollout_bucket(r)
   cand = np.zeros((n_pad, k), dtype=np.int32)
   cand_on = np.zeros((n_pad, k), dtype=bool)
+  slot_of = np.zeros((n, n), dtype=np.int64)
   for i in range(n):
     # Ascending agent order, then the ego: ties in distance go to the earliest entry.
     slots = np.append(np.flatnonzero(near[i]), n_pad)
     cand[i, : len(slots)] = slots
     cand_on[i, : len(slots)] = True
+    slot_of[i, slots[:-1]] = np.arange(len(slots) - 1)
+  # Corridor segments each footprint segment can meet: table (NP, K, segment, L) of corridor
+  # segment indices, s_pad (an empty corridor piece) where there are fewer.
+  key = np.stack([pairs[:, 0], slot_of[pairs[:, 0], pairs[:, 1]], pairs[:, 3]], -1)
+  _, rank, many = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+  rank = rank.reshape(-1)
+  order = np.argsort(rank, kind="stable")
+  start = np.concatenate([[0], np.cumsum(many)])
+  col = np.empty(len(pairs), dtype=np.int64)
+  col[order] = np.arange(len(pairs)) - start[rank[order]]
+  n_list = _bucket(int(many.max()) if len(many) else 1)
 
   def pad(x, shape, fill=0.0, edge=False):
     out = np.full(shape, fill, dtype=x.dtype)
@@ -726,6 +801,8 @@ def _run(cache, idm, ego_states, config):
   ego = np.ascontiguousarray(np.moveaxis(ego, 0, 1))  # (T, R, 11)
   while True:
     s_all = s_pad + window + 1
+    meets = np.full((n_pad, k, s_all, n_list), s_pad, dtype=np.int32)
+    meets[key[:, 0], key[:, 1], key[:, 2], col] = pairs[:, 2]
     arrays = dict(
       a=pad(seg.a, (n_pad, s_all, 2)),
       ab=pad(seg.ab, (n_pad, s_all, 2)),
@@ -755,6 +832,7 @@ def _run(cache, idm, ego_states, config):
         arrays,
         cand,
         cand_on,
+        meets,
         config=config,
         window=window,
       )
