@@ -366,17 +366,18 @@ def _candidates(seg: _Segments, reach: np.ndarray, width: np.ndarray, centre: np
   box_hi = np.where(on[..., None], np.maximum(a, b), -np.inf)
   # Margin: boxes sit on the unsimplified path, within the tolerance of these segments.
   limit = width[:, None] / 2 + reach[None] + 2 * GEOMETRY_TOLERANCE  # (N, N)
+  grow = limit.max()  # the bounds of i's segments grown by the largest limit
   near = np.zeros((n, n), dtype=bool)
   pairs = []
   # Rows of vehicles i per pass: all at once for short paths, bounded memory for long ones.
   step = max(1, (1 << 20) // max(n * s * s, 1))
   for i0 in range(0, n, step):
     rows = slice(i0, min(i0 + step, n))
-    gap = np.maximum(
-      box_lo[None, None] - box_hi[rows, :, None, None],
-      box_lo[rows, :, None, None] - box_hi[None, None],
-    ).max(-1)  # (I, S, N, S)
-    ii, ss, jj, tt = np.nonzero(gap <= limit[rows][:, None, :, None])
+    lo_i, hi_i = box_lo[rows, :, None, None] - grow, box_hi[rows, :, None, None] + grow
+    lo_j, hi_j = box_lo[None, None], box_hi[None, None]
+    close = (lo_j[..., 0] <= hi_i[..., 0]) & (lo_i[..., 0] <= hi_j[..., 0])
+    close &= (lo_j[..., 1] <= hi_i[..., 1]) & (lo_i[..., 1] <= hi_j[..., 1])  # (I, S, N, S)
+    ii, ss, jj, tt = np.nonzero(close)
     ii += i0
     a_i, b_i, a_j, b_j = a[ii, ss], b[ii, ss], a[jj, tt], b[jj, tt]
     d = np.minimum(
