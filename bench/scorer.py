@@ -124,9 +124,11 @@ def measure_reactive(repeats: int) -> dict[str, float]:
 
 def _curved_cache(rng, token):
   """Synthetic cache: 7 IDM vehicles on 3 crossing arcs of 100 m with a vertex every metre."""
-  import types
-
   from drivefuture_jax.metrics.pdm import reactive
+
+  if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+  from tests.metrics.reactive_reference import idm_only_cache
 
   lanes = []
   for _ in range(3):
@@ -148,22 +150,7 @@ def _curved_cache(rng, token):
     paths.append(lane)
     prog.append(s)
     speed.append(rng.uniform(0, 12))
-  a = len(boxes)
-  boxes = np.array(boxes)
-  return types.SimpleNamespace(
-    token=token,
-    idm_mode=np.full(a, reactive.MODE_IDM, dtype=np.int8),
-    idm_path=np.stack(paths),
-    idm_path_length=np.array([reactive._arc(p[:, :2])[-1] for p in paths]),
-    idm_progress=np.array(prog),
-    idm_speed=np.array(speed),
-    idm_target_velocity=np.full(a, 10.0),
-    idm_box=boxes,
-    idm_parked=np.zeros(a, dtype=bool),
-    agent_boxes=np.broadcast_to(boxes, (41, a, 5)).copy(),
-    agent_velocity=np.zeros((41, a, 2)),
-    agent_valid_raw=np.ones((41, a), dtype=bool),
-  )
+  return idm_only_cache(token, boxes, paths, prog, speed)
 
 
 def measure_reactive_curved(repeats: int) -> dict[str, float]:

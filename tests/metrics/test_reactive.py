@@ -13,7 +13,12 @@ from drivefuture_jax.data.synthetic import generate
 from drivefuture_jax.metrics.pdm import builder, evaluate, geometry, reactive, scorer, toy_scene
 from drivefuture_jax.metrics.pdm.simulation import PACIFICA
 from drivefuture_jax.metrics.pdm.toy_scene import constant_velocity_poses as cv
-from tests.metrics.reactive_reference import idm_speed, sequential_numpy, shapely_reference
+from tests.metrics.reactive_reference import (
+  idm_only_cache,
+  idm_speed,
+  sequential_numpy,
+  shapely_reference,
+)
 
 REACTIVE = scorer.ScorerConfig(traffic="reactive_idm")
 
@@ -248,10 +253,6 @@ def test_parked_vehicle_off_the_lanes_stands_still():
   np.testing.assert_array_equal(boxes[0, :, 0], np.broadcast_to(cache.agent_boxes[0, 0], (41, 5)))
 
 
-def _arc_length(path):
-  return float(np.hypot(*np.diff(path[:, :2], axis=0).T).sum())
-
-
 def _random_states(rng, r, t=41):
   """(R, T, 11) ego rollouts at constant velocity from random starts near the origin."""
   states = np.zeros((r, t, 11))
@@ -280,8 +281,6 @@ def _curved_lane(rng, spacing=4.0):
 
 def _random_cache(rng, curved=False, spacing=4.0):
   """Lanes at random angles through a common region (straight or curved), vehicles on them."""
-  import types
-
   lanes = []
   for _ in range(3):
     if curved:
@@ -302,22 +301,7 @@ def _random_cache(rng, curved=False, spacing=4.0):
     paths.append(lane)
     prog.append(s)
     speed.append(rng.uniform(0, 12))
-  a = len(boxes)
-  boxes = np.array(boxes)
-  return types.SimpleNamespace(
-    token="random",
-    idm_mode=np.full(a, reactive.MODE_IDM, dtype=np.int8),
-    idm_path=np.stack(paths),
-    idm_path_length=np.array([_arc_length(p) for p in paths]),
-    idm_progress=np.array(prog),
-    idm_speed=np.array(speed),
-    idm_target_velocity=np.full(a, 10.0),
-    idm_box=boxes,
-    idm_parked=np.zeros(a, dtype=bool),
-    agent_boxes=np.broadcast_to(boxes, (41, a, 5)).copy(),
-    agent_velocity=np.zeros((41, a, 2)),
-    agent_valid_raw=np.ones((41, a), dtype=bool),
-  )
+  return idm_only_cache("random", boxes, paths, prog, speed)
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
