@@ -237,68 +237,33 @@ def no_at_fault_collision(states, coords, areas, cache, vehicle=PACIFICA, traffi
     (nc (P,), collision_step (P,) with inf for none).
   """
   p, t = states.shape[:2]
-  if traffic is not None:
-    return _nc_per_row(states, coords, areas, cache, vehicle, traffic)
-  boxes = cache.agent_boxes[:t]
-  valid = cache.agent_valid[:t]
-  a = boxes.shape[1]
   nc = np.ones(p)
   first_t = np.full(p, np.inf)
-  if a == 0:
-    return nc, first_t
   h = states[..., StateIndex.HEADING]
   ego = np.stack([coords[:, :, 4, 0], coords[:, :, 4, 1], np.cos(h), np.sin(h)])
-  ip, it, ia = _box_contacts(ego, _agent_pack(boxes, valid), cache.ego_state[:2], vehicle)
+  if traffic is None:
+    boxes, velocity, valid = cache.agent_boxes[:t], cache.agent_velocity[:t], cache.agent_valid[:t]
+    contacts, a = _box_contacts, boxes.shape[1]
+  else:
+    boxes, velocity, valid = (x[:, :t] for x in traffic)
+    contacts, a = _box_contacts_per_row, boxes.shape[2]
+  if a == 0:
+    return nc, first_t
+  ip, it, ia = contacts(ego, _agent_pack(boxes, valid), cache.ego_state[:2], vehicle)
   if len(ip) == 0:
     return nc, first_t
   sel = _first_contact(ip, ia, it, a)
   ip, it, ia = ip[sel], it[sel], ia[sel]
+  speed0 = first_seen_speed(velocity, valid)
+  if traffic is None:
+    box, track_speed = boxes[it, ia], speed0[ia]
+  else:
+    box, track_speed = boxes[ip, it, ia], speed0[ip, ia]
   ego_box = coords[ip, it, :4]
-  agent_corners = geometry.box_corners(*np.moveaxis(boxes[it, ia], -1, 0))
-  st = states[ip, it]
-  ego_speed = np.hypot(st[:, StateIndex.VELOCITY_X], st[:, StateIndex.VELOCITY_Y])
-  is_agent = cache.agent_class[ia] < NUM_AGENT_CLASSES
-  track_speed = first_seen_speed(cache.agent_velocity[:t], valid)[ia]
-  track_stopped = ~is_agent | (track_speed <= STOPPED_SPEED_COLLISION)
-  angle = _relative_angle(st[:, :2], st[:, StateIndex.HEADING], boxes[it, ia, :2])
-  behind = angle > BEHIND_ANGLE
-  front = geometry.segment_intersects_box(ego_box[:, 0], ego_box[:, 3], agent_corners)
-  ego_stopped = ego_speed <= STOPPED_SPEED_COLLISION
-  stopped_track = ~ego_stopped & track_stopped
-  active = ~ego_stopped & ~track_stopped & ~behind
-  active_front = active & front
-  lateral = active & ~front
-  risky = areas["multiple_lanes"][ip, it] | areas["non_drivable_area"][ip, it]
-  at_fault = active_front | stopped_track | (lateral & risky)
-  penalty = np.where(is_agent, 0.0, 0.5)
-  np.minimum.at(nc, ip[at_fault], penalty[at_fault])
-  np.minimum.at(first_t, ip[at_fault], it[at_fault].astype(float))
-  return nc, first_t
-
-
-def _nc_per_row(states, coords, areas, cache, vehicle, traffic):
-  """NC against agents of each proposal's own (reactive) traffic."""
-  p, t = states.shape[:2]
-  boxes, velocity, valid = (x[:, :t] for x in traffic)
-  a = boxes.shape[2]
-  nc = np.ones(p)
-  first_t = np.full(p, np.inf)
-  if a == 0:
-    return nc, first_t
-  h = states[..., StateIndex.HEADING]
-  ego = np.stack([coords[:, :, 4, 0], coords[:, :, 4, 1], np.cos(h), np.sin(h)])
-  ip, it, ia = _box_contacts_per_row(ego, _agent_pack(boxes, valid), cache.ego_state[:2], vehicle)
-  if len(ip) == 0:
-    return nc, first_t
-  sel = _first_contact(ip, ia, it, a)
-  ip, it, ia = ip[sel], it[sel], ia[sel]
-  ego_box = coords[ip, it, :4]
-  box = boxes[ip, it, ia]
   agent_corners = geometry.box_corners(*np.moveaxis(box, -1, 0))
   st = states[ip, it]
   ego_speed = np.hypot(st[:, StateIndex.VELOCITY_X], st[:, StateIndex.VELOCITY_Y])
   is_agent = cache.agent_class[ia] < NUM_AGENT_CLASSES
-  track_speed = first_seen_speed(velocity, valid)[ip, ia]
   track_stopped = ~is_agent | (track_speed <= STOPPED_SPEED_COLLISION)
   angle = _relative_angle(st[:, :2], st[:, StateIndex.HEADING], box[:, :2])
   behind = angle > BEHIND_ANGLE
