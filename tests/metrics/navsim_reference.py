@@ -135,11 +135,12 @@ def fit_profiles(poses: np.ndarray):
       for j in range(1, k + 1):
         a[2 * k + r, j] = comp * DT**2
   y = xy.reshape(-1)
-  # Jerk penalty on consecutive accelerations a_1..a_{m-1}.
+  # "Jerk" penalty as NAVSIM's _make_banded_difference_matrix leaves it: its [:, :-1] = -I
+  # assignment overwrites the +1 band, so row i penalises -a_{i+1}, and the last row also +a_{m-1}.
   rj = np.zeros((m - 2, m))
   for i in range(m - 2):
     rj[i, i + 1] = -1.0
-    rj[i, i + 2] = 1.0
+  rj[m - 3, m - 1] = 1.0
   sol = np.linalg.pinv(a.T @ a + JERK_PENALTY * rj.T @ rj) @ a.T @ y
   velocity = _integrate(sol[0], sol[1:])
   # Heading change k = dt * v_k * (kappa0 + dt * sum_{j<k} kappa_rate_j).

@@ -14,7 +14,6 @@ import pytest
 from drivefuture_jax.metrics.pdm import (
   builder,
   geometry,
-  pdm_closed,
   scorer,
   simulation,
   submetrics,
@@ -45,9 +44,9 @@ def ref_fit_velocity_curvature_profiles(
   lower = (k[None, :] <= row_step[:, None]).astype(np.float64)
   a_mat = col[..., None] * dt**2 * lower[None]
   a_mat[..., 0] = col * dt
-  band = np.zeros((m - 2, m - 1))
-  band[:, 1:] += np.eye(m - 2)
-  band[:, :-1] -= np.eye(m - 2)
+  # NAVSIM's band (its second assignment overwrites the first; see navsim_jerk_band).
+  band = -np.eye(m - 2, m - 1)
+  band[-1, -1] = 1.0
   r_mat = np.concatenate([np.zeros((m - 2, 1)), band], axis=1)
   a_t = np.swapaxes(a_mat, 1, 2)
   ata = a_t @ a_mat + jerk_penalty * (r_mat.T @ r_mat)[None]
@@ -268,47 +267,6 @@ def ref_time_to_collision(states, coords, areas, cache, *, num_eval_steps):
   return ttc
 
 
-def ref_idm_proposals(
-  centerline, ego_state, agent_boxes, agent_velocity, agent_valid, *, speed_limit=None
-):
-  config = pdm_closed.IDMConfig()
-  v_limit = speed_limit if speed_limit else config.fallback_target_velocity
-  paths = [centerline] + [pdm_closed.offset_polyline(centerline, o) for o in config.lateral_offsets]
-  targets = np.asarray(config.speed_limit_fractions) * v_limit
-  v0 = float(np.hypot(ego_state[3], ego_state[4]))
-  out = []
-  for path in paths:
-    s0, _ = geometry.polyline_project(path, ego_state[None, :2])
-    s0 = float(s0[0])
-    if agent_boxes.shape[0]:
-      along, dist = geometry.polyline_project(path, agent_boxes[:, :2])
-      on_path = agent_valid & (dist < 0.5 * (agent_boxes[:, 4] + 2.297)) & (along > s0)
-      lead_s = np.where(on_path, along - 0.5 * agent_boxes[:, 3], np.inf)
-      lead_v = np.where(on_path, np.linalg.norm(agent_velocity, axis=-1), 0.0)
-    else:
-      lead_s, lead_v = np.full(1, np.inf), np.zeros(1)
-    s = np.full(len(targets), s0)
-    v = np.full(len(targets), v0)
-    traj_s = [s.copy()]
-    for step in range(config.num_poses):
-      gap_all = lead_s[None] + lead_v[None] * (step * config.dt) - s[:, None] - 4.049
-      idx = np.argmin(np.where(np.isfinite(gap_all), gap_all, np.inf), axis=1)
-      gap = np.take_along_axis(gap_all, idx[:, None], 1)[:, 0]
-      dv = v - lead_v[idx]
-      s_star = 1.0 + v * 1.5 + v * dv / (2.0 * np.sqrt(1.5 * 3.0))
-      interaction = np.where(
-        np.isfinite(gap), (np.maximum(s_star, 0.0) / np.maximum(gap, 0.1)) ** 2, 0.0
-      )
-      acc = 1.5 * (1.0 - (v / np.maximum(targets, 1e-3)) ** 10.0 - interaction)
-      v = np.maximum(v + np.clip(acc, -3.0, 1.5) * config.dt, 0.0)
-      s = s + v * config.dt
-      traj_s.append(s.copy())
-    poses = pdm_closed._sample_path(path, np.stack(traj_s, axis=1))
-    poses[:, 0] = ego_state[:3]
-    out.append(poses)
-  return np.concatenate(out, axis=0)
-
-
 # ---------------------------------------------------------------------------------------------
 # Random inputs
 
@@ -480,34 +438,6 @@ def test_areas_and_collisions_match_reference(seed):
   assert (nc < 1).any() and (ttc == 0).any() and (ttc == 1).any()
 
 
-def test_idm_proposals_match_reference():
-  rng = np.random.default_rng(30)
-  for trial in range(40):
-    th = np.linspace(0, rng.uniform(0, 2), 150)
-    rad = rng.uniform(30, 300)
-    line = np.stack([rad * np.sin(th), rad * (1 - np.cos(th))], -1) + rng.normal(size=2) * 100
-    state = np.zeros(11)
-    state[:2] = line[5] + rng.normal(size=2)
-    state[3:5] = rng.uniform(0, 15), rng.normal() * 0.3
-    a = int(rng.integers(0, 20))
-    idx = rng.integers(0, len(line), a)
-    boxes = np.concatenate(
-      [
-        line[idx] + rng.normal(size=(a, 2)) * 2,
-        rng.uniform(-3, 3, (a, 1)),
-        rng.uniform(1, 6, (a, 1)),
-        rng.uniform(0.5, 3, (a, 1)),
-      ],
-      1,
-    )
-    vel = rng.normal(size=(a, 2)) * 5
-    valid = rng.uniform(size=a) > 0.2
-    limit = None if trial % 3 == 0 else float(rng.uniform(5, 20))
-    got = pdm_closed.idm_proposals(line, state, boxes, vel, valid, speed_limit=limit)
-    expect = ref_idm_proposals(line, state, boxes, vel, valid, speed_limit=limit)
-    np.testing.assert_array_equal(got, expect)
-
-
 # Columns that carry the simulation's rounding; every other column is compared exactly.
 CONTINUOUS = ("simulated_states", "raw_progress", "ego_progress", "pdm_score", "score")
 
@@ -551,7 +481,7 @@ def test_scores_match_reference_pipeline(version, monkeypatch):
   assert len(np.unique(scores)) > 5
 
 
-def test_cache_build_matches_reference_idm(monkeypatch):
+def test_cache_build_matches_reference_simulation(monkeypatch):
   rng = np.random.default_rng(50)
   inputs = toy_scene.straight_road_inputs(
     agents=[
@@ -561,7 +491,6 @@ def test_cache_build_matches_reference_idm(monkeypatch):
     red_light_x=(60.0, 65.0),
   )
   got = builder.build_metric_cache(inputs, radius=70.0)
-  monkeypatch.setattr(pdm_closed, "idm_proposals", ref_idm_proposals)
   monkeypatch.setattr(simulation, "simulate", lambda ref, init, **kw: ref_simulate(ref, init))
   expect = builder.build_metric_cache(inputs, radius=70.0)
   np.testing.assert_array_equal(got.pdm_closed_poses, expect.pdm_closed_poses)

@@ -390,32 +390,33 @@ BOUNDARY_SCENES = {
     [_cv(10.0)],
     {("v2", "no_at_fault_collisions"): [1.0]},
   ),
-  # Comfort thresholds, in pairs 1-3 % inside / outside one bound with every other check below
-  # 97 %: lon. acceleration + (v2, v1), lon. acceleration - (v2, v1), lon. jerk (v1), yaw rate.
+  # Comfort thresholds, in pairs 1-3 % inside / outside one bound (under NAVSIM's LQR fit, whose
+  # "jerk" penalty acts on the accelerations themselves): lon. acceleration + (v2; v1 and v2),
+  # braking over 3 s (v2), 0.5 s (v1) and 2 s (v2), yaw rate (v1, v2).
   "comfort_bounds": (
     lambda: toy_scene.straight_road_inputs(),
     ("v2", "v1"),
     "off",
     [
-      _profile(2.36, 1.0),
-      _profile(2.44, 1.0),
+      _profile(2.40, 1.0),
+      _profile(2.46, 1.0),
       _profile(2.46, 1.5),
-      _profile(2.54, 1.5),
-      _profile(-5.5, 3.0),
+      _profile(2.52, 1.5),
       _profile(-6.45, 3.0),
-      _profile(-6.35, 0.5),
+      _profile(-6.6, 3.0),
+      _profile(-6.4, 0.5),
       _profile(-6.55, 0.5),
-      _profile(-5.6, 2.0),
-      _profile(-6.5, 2.0),
-      _profile(yaw_rate=0.73),
+      _profile(-4.8, 2.0),
+      _profile(-5.0, 2.0),
+      _profile(yaw_rate=0.72),
       _profile(yaw_rate=0.75),
-      # The 8-sample acceleration filter of v2: a wider one passes the first, fails the second.
-      _profile(2.4, 1.0),
+      # The 8-sample acceleration filter of v2: a wider pulse fails, a higher short one passes.
+      _profile(2.45, 1.0),
       _profile(2.8, 0.3, until=1.5),
     ],
     {
-      ("v2", "history_comfort"): [1, 0, 0, 0, 1, 0, 0, 0, 0, 0, 1, 0, 0, 1],
-      ("v1", "comfort"): [0, 0, 1, 0, 1, 1, 1, 0, 1, 0, 1, 0, 0, 1],
+      ("v2", "history_comfort"): [1, 0, 1, 0, 1, 0, 0, 0, 1, 0, 1, 0, 0, 1],
+      ("v1", "comfort"): [0, 0, 1, 0, 1, 1, 1, 0, 1, 1, 1, 0, 0, 1],
     },
   ),
   # HC history: logged lateral acceleration (bound 4.89), a lateral-acceleration pulse (jerk

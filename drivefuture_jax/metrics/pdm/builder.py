@@ -288,7 +288,9 @@ def build_metric_cache(
   if not red_ids:
     red_edges = np.zeros((0, 1, 4))
 
-  centerline = np.asarray(inputs.centerline, dtype=np.float64)
+  centerline_poses = np.asarray(inputs.centerline, dtype=np.float64)
+  centerline = np.ascontiguousarray(centerline_poses[:, :2])
+  order_now = {str(cid): k for k, (cid, _) in enumerate(inputs.traffic_lights[0])} if status else {}
   kwargs = dict(
     token=inputs.token,
     log_name=inputs.log_name,
@@ -315,19 +317,19 @@ def build_metric_cache(
     agent_valid_raw=valid_raw,
     **_idm_arrays(inputs, ego_state, boxes, vel, present0, cls),
   )
-  # PDM-Closed: IDM proposals scored against this cache with the plain (unfiltered) scorer.
-  proposals = pdm_closed.idm_proposals(
-    # PDM-Closed's own observation ignores the tracks the ego overlaps at t = 0 in both versions.
-    centerline,
-    ego_state,
-    boxes[0],
-    vel[0],
-    present0 & ~overlap0,
-    speed_limit=inputs.speed_limit,
+  # PDM-Closed: its IDM proposals scored against its own observation, the best one extended.
+  red_now = [(i, by_id[i].polygon) for i in red_ids if status and i in status[0]]
+  red_now.sort(key=lambda item: order_now.get(item[0], len(order_now)))
+  observation = pdm_closed.closed_loop_observation(
+    ego_state, boxes[0], vel[0], cls, present0, red_now
   )
+  generator = pdm_closed.PDMClosedGenerator(
+    centerline_poses, ego_state, observation, speed_limit=inputs.speed_limit
+  )
+  proposals = generator.proposals()
   draft = MetricCache(pdm_closed_poses=proposals[0], **kwargs)
-  best = _select_pdm_closed(pdm_closed_observation(draft, present0, overlap0), proposals)
-  cache = MetricCache(pdm_closed_poses=proposals[best], **kwargs)
+  best = _select_pdm_closed(pdm_closed_observation(draft, observation), proposals)
+  cache = MetricCache(pdm_closed_poses=generator.trajectory(best), **kwargs)
   cache.validate()
   return cache
 
@@ -350,32 +352,32 @@ def _idm_arrays(inputs, ego_state, boxes, vel, present0, cls) -> dict:
 
 
 def pdm_closed_observation(
-  cache: MetricCache, present0: np.ndarray, ignored0: np.ndarray, radius: float = 100.0
+  cache: MetricCache, observation: pdm_closed.ClosedLoopObservation
 ) -> MetricCache:
-  """The cache with PDM-Closed's own observation in place of the logged future (`update`).
+  """The cache with PDM-Closed's own observation in place of the logged future.
 
-  PDM-Closed sees only the current frame: agents move on at their current velocity, other
-  objects stand, both re-sampled every 0.2 s and held in between (`observation_sample_res=2`),
-  the red lights stay as they are now; objects farther than `radius` from the ego centre and
-  those the ego overlaps at t = 0 are left out.
+  PDM-Closed sees only the current frame (`pdm_closed.closed_loop_observation`): its objects move
+  on at constant speed along their heading, re-sampled every 0.2 s and held in between; red
+  lights stay as they are now. The objects the ego overlaps at t = 0 are left out: NAVSIM's
+  scorer starts every proposal with them as already collided (no NC, no TTC).
 
   Args:
     cache: the metric cache (its t = 0 boxes and velocities).
-    present0: (A,) tracks in the current frame; ignored0: (A,) tracks the ego overlaps at t = 0.
-    radius: PDM-Closed's map radius.
+    observation: PDM-Closed's observation of the same frame.
   """
-  from drivefuture_jax.metrics.pdm.submetrics import ego_coords
-
   t = cache.agent_boxes.shape[0]
   box0, vel0 = cache.agent_boxes[0], cache.agent_velocity[0]
+  is_object = observation.agent_index >= 0
+  idx = observation.agent_index[is_object]
+  keep = np.zeros(box0.shape[0], dtype=bool)
+  keep[idx[~observation.collided[is_object]]] = True
+  dxy = np.zeros((box0.shape[0], 2))
+  dxy[idx] = observation.dxy[is_object]
+  held_s = (np.arange(t) // observation.sample_res * observation.sample_res * 0.1)[:, None, None]
+  boxes = np.broadcast_to(box0, (t,) + box0.shape).copy()
+  boxes[..., :2] += held_s * dxy
   moving = cache.agent_class < metric_cache.NUM_AGENT_CLASSES
   vel0 = np.where(moving[:, None], vel0, 0.0)
-  centre = ego_coords(cache.ego_state[None])[0, 4]
-  near = np.hypot(*(box0[:, :2] - centre).T) <= radius
-  keep = present0 & ~ignored0 & near
-  held_s = (np.arange(t) // 2 * 2 * 0.1)[:, None, None]
-  boxes = np.broadcast_to(box0, (t,) + box0.shape).copy()
-  boxes[..., :2] += held_s * vel0
   return dataclasses.replace(
     cache,
     agent_boxes=boxes,

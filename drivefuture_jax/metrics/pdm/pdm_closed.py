@@ -1,11 +1,38 @@
-"""PDM-Closed reference planner: 15 IDM proposals along the route centerline, self-scored.
+"""PDM-Closed, the reference planner of NAVSIM's metric cache, as NAVSIM builds it.
 
-Three paths (the centerline and lateral offsets of -1 m and +1 m) times five target speeds
-(0.2 ... 1.0 of the speed limit) are rolled out with the intelligent driver model (IDM) behind
-the nearest agent on the path, simulated with the LQR/bicycle model and scored by the PDM scorer
-without human filter and with HC = 1; the best proposal is the reference.
+NAVSIM's `MetricCacheProcessor` runs `PDMClosedPlanner` once per token; its trajectory is the
+reference whose progress normalises EP. This module follows NAVSIM's `PDMObservation.update`,
+`PDMObjectManager`, `PDMPath`, `PDMGenerator` and `BatchIDMPolicy` (identical in v1.1 and v2):
 
-Shapes: C centerline vertices, P = 15 proposals, T = 51 poses at 0.1 s (index 0 = t 0).
+- Observation: the current frame's objects within 100 m of the ego centre (nearest 50 vehicles,
+  25 pedestrians, 10 bicycles, 50 static objects), agents moved at constant speed along their
+  heading (reversed when they drive backwards), re-sampled every 0.2 s, plus the polygons of red
+  on-route lane connectors; objects the ego overlaps at t = 0 (red lights: that it is within)
+  are "collided" and never lead.
+- Paths: the centerline and its parallels at -1 m and +1 m (offset along each vertex heading),
+  interpolated linearly in (x, y, unwrapped heading) over cumulative vertex distance, distances
+  clipped to [1e-5, length].
+- Proposals: 3 paths x 5 IDM target speeds (0.2 ... 1.0 of the starting lane's speed limit, or
+  of 15 m/s). The leading object is searched every second step among the objects meeting the
+  path's driving corridor (the path's vertices from the ego's progress to 5 s at the highest
+  target speed, buffered by half the ego width with square caps), ahead in progress of the
+  proposal, nearest by polygon distance to the proposal's ego box; a red light leads at speed 0,
+  an agent at its speed projected onto the proposal's heading; with nothing ahead, the path end
+  leads. IDM integrates with explicit Euler steps (progress with the old speed), the gap clamped
+  to the minimum gap, the speed not clamped at 0.
+
+NAVSIM quirks we copy on purpose (the scores must equal the leaderboard's):
+- The leading-object array of step 0 is never filled, so the first step (odd, no search) follows
+  a lead at progress 0: the ego brakes as hard as IDM allows during the first 0.1 s.
+- One leading-object record is reused across the proposals of a path within a step: a field a
+  proposal does not set keeps the previous proposal's value (the speed of a red light or of free
+  driving, the rear length of an object lead).
+- The corridor takes only the path's own vertices inside the distance window (no interpolated
+  end points), as `PDMPath.substring`'s fast path does.
+- The first pose is the ego's projection onto the path, not the ego pose.
+
+Shapes: C path vertices, P = 15 proposals (path-major), T = 41 proposal poses at 0.1 s (index 0 =
+t 0), 51 for the selected trajectory, N observed objects, S forecast samples.
 """
 
 from __future__ import annotations
@@ -13,13 +40,17 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+import shapely
+import shapely.ops
 
 from drivefuture_jax.metrics.pdm import geometry
+from drivefuture_jax.metrics.pdm.metric_cache import OBJECT_CLASSES
+from drivefuture_jax.metrics.pdm.simulation import PACIFICA, VehicleParameters, normalize_angle
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
-class IDMConfig:
-  """`BatchIDMPolicy` and proposal constants of NAVSIM's metric-cache PDM-Closed."""
+class PDMClosedConfig:
+  """Constants of NAVSIM's metric-cache PDM-Closed (`MetricCacheProcessor.__init__`)."""
 
   speed_limit_fractions: tuple[float, ...] = (0.2, 0.4, 0.6, 0.8, 1.0)
   fallback_target_velocity: float = 15.0
@@ -27,109 +58,375 @@ class IDMConfig:
   headway_time: float = 1.5
   accel_max: float = 1.5
   decel_max: float = 3.0
-  exponent: float = 10.0
+  acceleration_exponent: int = 10
   lateral_offsets: tuple[float, ...] = (-1.0, 1.0)
-  num_poses: int = 50
+  proposal_poses: int = 40
+  trajectory_poses: int = 50
   dt: float = 0.1
+  leading_agent_update_rate: int = 2
+  observation_sample_res: int = 2
+  map_radius: float = 100.0
+  max_vehicles: int = 50
+  max_pedestrians: int = 25
+  max_bicycles: int = 10
+  max_static_objects: int = 50
+
+  def __post_init__(self):
+    if self.trajectory_poses < self.proposal_poses:
+      raise ValueError(
+        f"trajectory_poses ({self.trajectory_poses}) must be >= proposal_poses "
+        f"({self.proposal_poses})"
+      )
+    if self.observation_sample_res < 1 or self.leading_agent_update_rate < 1:
+      raise ValueError("observation_sample_res and leading_agent_update_rate must be >= 1")
+
+  @property
+  def observation_samples(self) -> int:
+    """Forecast horizon in steps: the trajectory, or the proposals + 1 s for TTC if longer."""
+    ttc = self.proposal_poses + int(1 / self.dt)
+    return ttc if ttc > self.trajectory_poses else self.trajectory_poses
 
 
-def offset_polyline(line: np.ndarray, offset: float) -> np.ndarray:
-  """Shifts a polyline laterally (positive to the left): (C, 2) -> (C, 2)."""
-  d = np.gradient(line, axis=0)
-  d /= np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-9)
-  normal = np.stack([-d[:, 1], d[:, 0]], -1)
-  return line + offset * normal
+# ----------------------------------------------------------------------------------------------
+# Paths
 
 
-def _sample_path(line: np.ndarray, s: np.ndarray) -> np.ndarray:
-  """Poses (..., 3) at arc lengths s (...) along a polyline."""
-  seg = np.diff(line, axis=0)
-  seg_len = np.linalg.norm(seg, axis=-1)
-  cum = np.concatenate([[0.0], np.cumsum(seg_len)])
-  s = np.clip(s, 0.0, cum[-1])
-  i = np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(seg) - 1)
-  frac = (s - cum[i]) / np.maximum(seg_len[i], 1e-9)
-  xy = line[i] + frac[..., None] * seg[i]
-  heading = np.arctan2(seg[i, 1], seg[i, 0])
-  return np.concatenate([xy, heading[..., None]], -1)
-
-
-def idm_proposals(
-  centerline: np.ndarray,
-  ego_state: np.ndarray,
-  agent_boxes: np.ndarray,
-  agent_velocity: np.ndarray,
-  agent_valid: np.ndarray,
-  *,
-  speed_limit: float | None = None,
-  config: IDMConfig = IDMConfig(),
-) -> np.ndarray:
-  """Rolls out the 15 IDM proposals.
+class Path:
+  """A discrete path (`PDMPath`): linear interpolation of (x, y, unwrapped heading) by progress.
 
   Args:
-    centerline: (C, 2) route centerline.
-    ego_state: (11,) initial ego state.
-    agent_boxes: (A, 5) current agent boxes; agent_velocity: (A, 2); agent_valid: (A,).
-    speed_limit: lane speed limit in m/s (None uses the fallback velocity).
+    poses: (C, 2) or (C, 3) vertices; without headings, each vertex heads to the next (the last
+      repeats), as nuPlan's baseline paths do.
+  """
+
+  def __init__(self, poses: np.ndarray):
+    poses = np.asarray(poses, dtype=np.float64)
+    if poses.ndim != 2 or poses.shape[1] not in (2, 3) or len(poses) < 2:
+      raise ValueError(f"a path needs (C >= 2, 2 or 3) vertices, got shape {poses.shape}")
+    if poses.shape[1] == 2:
+      poses = with_vertex_headings(poses)
+    self.discrete = poses
+    self.states = poses.copy()
+    self.states[:, 2] = np.unwrap(self.states[:, 2], axis=0)
+    step = np.linalg.norm(np.diff(poses[:, :2], axis=0), axis=-1)
+    self.progress = np.cumsum(np.concatenate([[0.0], step]))
+    self.linestring = shapely.linestrings(poses[:, :2])
+
+  @property
+  def length(self) -> float:
+    return float(self.progress[-1])
+
+  def project(self, points) -> np.ndarray:
+    """Progress of shapely points (or an array of them) along the path."""
+    return shapely.line_locate_point(self.linestring, points)
+
+  def interpolate(self, distances: np.ndarray) -> np.ndarray:
+    """(..., 3) poses at the distances, clipped to [1e-5, length] (scipy's linear interp1d)."""
+    d = np.clip(np.asarray(distances, dtype=np.float64), 1e-5, self.length)
+    flat = d.reshape(-1)
+    hi = np.clip(np.searchsorted(self.progress, flat), 1, len(self.progress) - 1)
+    lo = hi - 1
+    x_lo, x_hi = self.progress[lo], self.progress[hi]
+    y_lo, y_hi = self.states[lo], self.states[hi]
+    slope = (y_hi - y_lo) / (x_hi - x_lo)[:, None]
+    out = slope * (flat - x_lo)[:, None] + y_lo
+    out[:, 2] = normalize_angle(out[:, 2])
+    out[np.isnan(out)] = 0.0
+    return out.reshape(d.shape + (3,))
+
+  def substring(self, start: float, end: float):
+    """The vertices with progress in [start, end] as a LineString (shapely's substring if < 2)."""
+    start = float(np.clip(start, 0.0, self.length))
+    end = float(np.clip(end, 0.0, self.length))
+    inside = (start <= self.progress) & (self.progress <= end)
+    if inside.sum() > 1:
+      return shapely.linestrings(self.states[inside, :2])
+    return shapely.ops.substring(self.linestring, start, end)
+
+
+def with_vertex_headings(line: np.ndarray) -> np.ndarray:
+  """(C, 2) polyline -> (C, 3) poses heading to the next vertex (the last repeats)."""
+  d = np.diff(line, axis=0)
+  h = np.arctan2(d[:, 1], d[:, 0])
+  return np.concatenate([line, np.append(h, h[-1])[:, None]], axis=1)
+
+
+def parallel_path(poses: np.ndarray, offset: float) -> np.ndarray:
+  """Vertices moved by `offset` to the left of their heading (`parallel_discrete_path`)."""
+  theta = poses[:, 2] + np.pi / 2
+  return np.stack(
+    [poses[:, 0] + np.cos(theta) * offset, poses[:, 1] + np.sin(theta) * offset, poses[:, 2]], -1
+  )
+
+
+# ----------------------------------------------------------------------------------------------
+# Observation
+
+
+@dataclasses.dataclass(frozen=True)
+class ClosedLoopObservation:
+  """PDM-Closed's constant-velocity forecast of the current frame (`PDMObservation.update`).
+
+  Attributes:
+    tokens: (N,) object tokens in NAVSIM's order: static objects, vehicles, pedestrians, bicycles
+      (each nearest first), then red lights ("red_light_<connector id>").
+    agent_index: (N,) index of the object in the cache's agents; -1 for red lights.
+    polygons: (S, N) shapely polygons at forecast samples 0, res, 2 res, ... steps.
+    centroids: (S, N) shapely centroids of `polygons`.
+    trees: S STRtrees over `polygons` (node capacity 10, as `PDMOccupancyMap`).
+    dxy: (N, 2) forecast velocity (zero for static objects and red lights).
+    speed: (N,) speed of agents, 0 for the others; heading: (N,) box headings.
+    is_red_light: (N,) bool; collided: (N,) bool, overlapped by the ego at t = 0.
+    sample_res: steps per forecast sample.
+  """
+
+  tokens: np.ndarray
+  agent_index: np.ndarray
+  polygons: np.ndarray
+  centroids: np.ndarray
+  trees: list
+  dxy: np.ndarray
+  speed: np.ndarray
+  heading: np.ndarray
+  is_red_light: np.ndarray
+  collided: np.ndarray
+  sample_res: int
+
+  def sample(self, time_idx: int) -> int:
+    """Forecast sample of a 0.1 s step."""
+    return time_idx // self.sample_res
+
+
+def ego_footprints(poses: np.ndarray, vehicle: VehicleParameters = PACIFICA) -> np.ndarray:
+  """(...,) shapely ego boxes of rear-axle poses (..., 3) (`CarFootprint.build_from_rear_axle`)."""
+  h = poses[..., 2]
+  cx = poses[..., 0] + vehicle.rear_axle_to_center * np.cos(h)
+  cy = poses[..., 1] + vehicle.rear_axle_to_center * np.sin(h)
+  corners = geometry.box_corners(cx, cy, h, vehicle.length, vehicle.width)
+  return shapely.polygons(corners)
+
+
+def _nearest(candidates: np.ndarray, dist: np.ndarray, limit: int) -> np.ndarray:
+  order = np.argsort(dist[candidates])
+  return candidates[order][:limit]
+
+
+def closed_loop_observation(
+  ego_state: np.ndarray,
+  boxes: np.ndarray,
+  velocity: np.ndarray,
+  classes: np.ndarray,
+  present: np.ndarray,
+  red_lights: list,
+  *,
+  config: PDMClosedConfig = PDMClosedConfig(),
+  vehicle: VehicleParameters = PACIFICA,
+) -> ClosedLoopObservation:
+  """Builds PDM-Closed's observation from the current frame.
+
+  Args:
+    ego_state: (11,) initial ego state (rear axle).
+    boxes: (A, 5) current boxes (x, y, heading, length, width); velocity: (A, 2) global.
+    classes: (A,) indices into `metric_cache.OBJECT_CLASSES`.
+    present: (A,) objects of the current frame.
+    red_lights: (connector id, shapely polygon) of the red on-route lane connectors now.
+    config: PDM-Closed constants.
 
   Returns:
-    (15, num_poses + 1, 3) global poses at 0.1 s.
+    The observation.
   """
-  v_limit = speed_limit if speed_limit else config.fallback_target_velocity
-  paths = [centerline] + [offset_polyline(centerline, o) for o in config.lateral_offsets]
-  targets = np.asarray(config.speed_limit_fractions) * v_limit
-  n = len(targets)
-  ego_xy = ego_state[:2]
-  v0 = float(np.hypot(ego_state[3], ego_state[4]))
-  # Leading agents of every path: centres within half a lane of the path, ahead of ego.
-  points = np.concatenate([ego_xy[None], agent_boxes[:, :2]], axis=0)
-  s0, lead_s, lead_v = [], [], []
-  for path in paths:
-    along, dist = geometry.polyline_project(path, points)
-    start = float(along[0])
-    if agent_boxes.shape[0]:
-      along, dist = along[1:], dist[1:]
-      speed_along = np.linalg.norm(agent_velocity, axis=-1)
-      on_path = agent_valid & (dist < 0.5 * (agent_boxes[:, 4] + 2.297)) & (along > start)
-      lead_s.append(np.where(on_path, along - 0.5 * agent_boxes[:, 3], np.inf))
-      lead_v.append(np.where(on_path, speed_along, 0.0))
+  ego_poly = ego_footprints(ego_state[:3], vehicle)
+  h = ego_state[2]
+  centre = ego_state[:2] + vehicle.rear_axle_to_center * np.array([np.cos(h), np.sin(h)])
+  dist = np.hypot(boxes[:, 0] - centre[0], boxes[:, 1] - centre[1])
+  cls = np.asarray(classes)
+  ok = np.asarray(present, dtype=bool) & (dist <= config.map_radius)
+  ok &= cls != OBJECT_CLASSES.index("ego")
+  dynamic = {
+    OBJECT_CLASSES.index("vehicle"): config.max_vehicles,
+    OBJECT_CLASSES.index("pedestrian"): config.max_pedestrians,
+    OBJECT_CLASSES.index("bicycle"): config.max_bicycles,
+  }
+  static = _nearest(
+    np.flatnonzero(ok & ~np.isin(cls, list(dynamic))), dist, config.max_static_objects
+  )
+  moving = [_nearest(np.flatnonzero(ok & (cls == c)), dist, n) for c, n in dynamic.items()]
+  order = np.concatenate([static] + moving).astype(np.int64)
+  num_static = len(static)
+
+  b = boxes[order]
+  corners = geometry.box_corners(*b.T)  # (n, 4, 2)
+  v = velocity[order]
+  speed = np.hypot(v[:, 0], v[:, 1])
+  forward = np.abs(normalize_angle(b[:, 2] - np.arctan2(v[:, 1], v[:, 0]))) < np.pi / 2
+  track_heading = np.where(forward, b[:, 2], normalize_angle(b[:, 2] + np.pi))
+  dxy = np.stack([np.cos(track_heading) * speed, np.sin(track_heading) * speed], -1)
+  dxy[:num_static] = 0.0
+  speed[:num_static] = 0.0
+
+  red_ids = [str(i) for i, _ in red_lights]
+  red_polys = np.array([p for _, p in red_lights], dtype=object).reshape(-1)
+  samples = np.arange(
+    0, config.observation_samples + config.observation_sample_res, config.observation_sample_res
+  )
+  polygons = np.empty((len(samples), len(order) + len(red_ids)), dtype=object)
+  for i, sample in enumerate(samples):
+    delta_t = float(sample) * config.dt
+    polygons[i, : len(order)] = shapely.polygons(corners + delta_t * dxy[:, None])
+    polygons[i, len(order) :] = red_polys
+  trees = [shapely.STRtree(row, node_capacity=10) for row in polygons]
+  centroids = shapely.centroid(polygons)
+
+  n = polygons.shape[1]
+  is_red = np.zeros(n, dtype=bool)
+  is_red[len(order) :] = True
+  hit = np.zeros(n, dtype=bool)
+  hit[trees[0].query(ego_poly, predicate="intersects")] = True
+  if is_red.any():
+    hit[is_red] &= shapely.within(ego_poly, polygons[0, is_red])
+  return ClosedLoopObservation(
+    tokens=np.array([str(i) for i in order] + [f"red_light_{i}" for i in red_ids], dtype=object),
+    agent_index=np.concatenate([order, np.full(len(red_ids), -1, dtype=np.int64)]),
+    polygons=polygons,
+    centroids=centroids,
+    trees=trees,
+    dxy=np.concatenate([dxy, np.zeros((len(red_ids), 2))]),
+    speed=np.concatenate([speed, np.zeros(len(red_ids))]),
+    heading=np.concatenate([b[:, 2], np.zeros(len(red_ids))]),
+    is_red_light=is_red,
+    collided=hit,
+    sample_res=config.observation_sample_res,
+  )
+
+
+# ----------------------------------------------------------------------------------------------
+# Proposals
+
+
+class PDMClosedGenerator:
+  """Unrolls PDM-Closed's IDM proposals (`PDMGenerator`), then extends the selected one.
+
+  Args:
+    centerline: (C, 3) (or (C, 2)) route centerline vertices.
+    ego_state: (11,) initial ego state (rear axle; velocity in the ego frame).
+    observation: `closed_loop_observation` of the same frame.
+    speed_limit: speed limit of the starting lane in m/s, or None.
+    config: PDM-Closed constants.
+  """
+
+  def __init__(
+    self,
+    centerline: np.ndarray,
+    ego_state: np.ndarray,
+    observation: ClosedLoopObservation,
+    *,
+    speed_limit: float | None = None,
+    config: PDMClosedConfig = PDMClosedConfig(),
+    vehicle: VehicleParameters = PACIFICA,
+  ):
+    self.config = config
+    self.vehicle = vehicle
+    self.obs = observation
+    base = Path(centerline)
+    self.paths = [base] + [Path(parallel_path(base.discrete, o)) for o in config.lateral_offsets]
+    fractions = np.asarray(config.speed_limit_fractions, dtype=np.float64)
+    limit = config.fallback_target_velocity if speed_limit is None else float(speed_limit)
+    self.targets = np.tile(fractions * limit, len(self.paths))
+    n = len(fractions)
+    self.path_of = np.repeat(np.arange(len(self.paths)), n)
+    p, t = len(self.targets), config.trajectory_poses + 1
+    self.progress = np.zeros((p, t))
+    self.velocity = np.zeros((p, t))
+    self.lead = np.zeros((p, t, 3))  # progress, velocity, rear length
+    self.poses = np.zeros((p, t, 3))
+    rear_axle = shapely.points(ego_state[:2])
+    for i, path in enumerate(self.paths):
+      rows = self.path_of == i
+      s0 = float(path.project(rear_axle))
+      self.progress[rows, 0] = s0
+      self.poses[rows, 0] = path.interpolate(np.array([s0]))[0]
+    self.velocity[:, 0] = ego_state[3]
+    horizon = abs(float(self.targets[:n].max())) * config.trajectory_poses * config.dt
+    corridors = []
+    for i, path in enumerate(self.paths):
+      s0 = self.progress[self.path_of == i, 0][0]
+      ahead = path.substring(s0, s0 + horizon)
+      corridors.append(shapely.buffer(ahead, vehicle.width / 2, cap_style="square"))
+    self.corridors = np.array(corridors, dtype=object)
+    self._unrolled = False
+
+  def proposals(self) -> np.ndarray:
+    """(P, proposal_poses + 1, 3) proposal poses (global rear axle, 0.1 s)."""
+    rows = np.arange(len(self.targets))
+    for t in range(1, self.config.proposal_poses + 1):
+      self._step(rows, t)
+    self._unrolled = True
+    return self.poses[:, : self.config.proposal_poses + 1].copy()
+
+  def trajectory(self, best: int) -> np.ndarray:
+    """(trajectory_poses + 1, 3) poses of proposal `best`, unrolled to the trajectory horizon."""
+    if not self._unrolled:
+      raise RuntimeError("PDMClosedGenerator.trajectory: call proposals() first")
+    rows = np.array([best])
+    for t in range(self.config.proposal_poses + 1, self.config.trajectory_poses + 1):
+      self._step(rows, t)
+    return self.poses[best].copy()
+
+  def _step(self, rows: np.ndarray, t: int) -> None:
+    if t % self.config.leading_agent_update_rate:
+      self.lead[rows, t] = self.lead[rows, t - 1]
     else:
-      lead_s.append(np.full(1, np.inf))
-      lead_v.append(np.zeros(1))
-    s0.append(start)
-  # One row per (path, target speed), all rolled out together.
-  lead_s = np.repeat(np.stack(lead_s), n, axis=0)  # (R, A)
-  lead_v = np.repeat(np.stack(lead_v), n, axis=0)
-  target_rows = np.tile(targets, len(paths))
-  s = np.repeat(np.asarray(s0), n)
-  v = np.full(len(s), v0)
-  rows = np.arange(len(s))
-  times = np.arange(config.num_poses) * config.dt
-  # Constant-velocity forecast of the leads at every step; leads that are not finite never
-  # become the nearest (their gap is +inf, as the masked arg-min of the step loop makes it).
-  forecast = lead_s[None] + lead_v[None] * times[:, None, None]  # (T, R, A)
-  forecast = np.where(np.isfinite(forecast), forecast, np.inf)
-  approach = 2.0 * np.sqrt(config.accel_max * config.decel_max)
-  speed_ratio_den = np.maximum(target_rows, 1e-3)
-  traj_s = np.empty((config.num_poses + 1, len(s)))
-  traj_s[0] = s
-  for step in range(config.num_poses):
-    gap_all = forecast[step] - s[:, None] - 4.049
-    idx = np.argmin(gap_all, axis=1)
-    gap = gap_all[rows, idx]
-    dv = v - lead_v[rows, idx]
-    s_star = config.min_gap_to_lead_agent + v * config.headway_time + v * dv / approach
-    interaction = np.where(
-      np.isfinite(gap), (np.maximum(s_star, 0.0) / np.maximum(gap, 0.1)) ** 2, 0.0
+      self._update_leads(rows, t)
+    self._propagate(rows, t)
+    for i, path in enumerate(self.paths):
+      sel = rows[self.path_of[rows] == i]
+      if len(sel):
+        self.poses[sel, t] = path.interpolate(self.progress[sel, t])
+
+  def _update_leads(self, rows: np.ndarray, t: int) -> None:
+    obs = self.obs
+    k = obs.sample(t)
+    used = np.unique(self.path_of[rows])
+    hits = obs.trees[k].query(self.corridors[used], predicate="intersects")
+    ego_polys = ego_footprints(self.poses[rows, t - 1], self.vehicle)
+    for i in used:
+      path = self.paths[i]
+      cand = hits[1][used[hits[0]] == i]
+      cand = cand[~obs.collided[cand]]
+      sel = np.flatnonzero(self.path_of[rows] == i)
+      if len(cand):
+        prog = path.project(obs.centroids[k, cand])
+        dist = shapely.distance(ego_polys[sel][:, None], obs.polygons[k, cand][None, :])
+      record = np.zeros(3)  # one record for the path's proposals, as NAVSIM reuses it
+      for j, r in zip(sel, rows[sel], strict=True):
+        current = self.progress[r, t - 1]
+        ahead = np.flatnonzero(prog > current) if len(cand) else np.zeros(0, dtype=np.int64)
+        if len(ahead):
+          nearest = ahead[np.argmin(dist[np.flatnonzero(sel == j)[0], ahead])]
+          record[0] = current + dist[np.flatnonzero(sel == j)[0], nearest]
+          o = cand[nearest]
+          if not obs.is_red_light[o]:
+            relative = normalize_angle(obs.heading[o] - self.poses[r, t - 1, 2])
+            record[1] = np.cos(relative) * obs.speed[o]
+        else:
+          record[0] = path.length
+          record[2] = self.vehicle.length / 2
+        self.lead[r, t] = record
+
+  def _propagate(self, rows: np.ndarray, t: int) -> None:
+    """One explicit-Euler IDM step (`BatchIDMPolicy.propagate`)."""
+    c = self.config
+    x, v = self.progress[rows, t - 1], self.velocity[rows, t - 1]
+    x_lead, v_lead, rear = self.lead[rows, t, 0], self.lead[rows, t, 1], self.lead[rows, t, 2]
+    target = self.targets[rows]
+    s_star = (
+      c.min_gap_to_lead_agent
+      + v * c.headway_time
+      + (v * (v - v_lead)) / (2 * np.sqrt(c.accel_max * c.decel_max))
     )
-    acc = config.accel_max * (1.0 - (v / speed_ratio_den) ** config.exponent - interaction)
-    acc = np.minimum(np.maximum(acc, -config.decel_max), config.accel_max)
-    v = np.maximum(v + acc * config.dt, 0.0)
-    s = s + v * config.dt
-    traj_s[step + 1] = s
-  out = []
-  for i, path in enumerate(paths):
-    poses = _sample_path(path, traj_s[:, i * n : (i + 1) * n].T)  # (n, T, 3)
-    poses[:, 0] = ego_state[:3]
-    out.append(poses)
-  return np.concatenate(out, axis=0)
+    s_alpha = np.maximum(x_lead - x - rear, c.min_gap_to_lead_agent)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+      v_dot = c.accel_max * (1 - (v / target) ** c.acceleration_exponent - (s_star / s_alpha) ** 2)
+    v_dot = np.clip(v_dot, -c.decel_max, c.accel_max)
+    self.progress[rows, t] = x + c.dt * v
+    self.velocity[rows, t] = v + c.dt * v_dot

@@ -410,7 +410,8 @@ class RouteInfo:
     roadblock_ids: corrected route roadblock ids.
     lane_ids: lanes and lane connectors of those roadblocks (`route_lane_ids`).
     starting_lane: the lane PDM-Closed starts from.
-    centerline: (C, 2) concatenated baseline paths of the Dijkstra lane sequence.
+    centerline: (C, 3) concatenated baseline discrete paths (x, y, heading) of the Dijkstra lane
+      sequence, joint vertices repeated as NAVSIM concatenates them.
     speed_limit: speed limit of the starting lane in m/s, or None.
   """
 
@@ -444,7 +445,10 @@ def route_info(graph: RoadGraph, pose: np.ndarray, route_roadblock_ids, nearby_l
   start_idx = route.index(rb) if rb in route else 0
   window = route[start_idx : start_idx + CENTERLINE_SEARCH_DEPTH]
   plan, _ = dijkstra_lanes(graph, start, set(lanes), window[-1])
-  centerline = np.concatenate([graph.lane_path(lane)[:, :2] for lane in plan], axis=0)
+  centerline = np.concatenate([graph.lane_path(lane) for lane in plan], axis=0)
   if len(centerline) < 2:
-    centerline = np.concatenate([centerline, centerline + 1e-3], axis=0)
+    raise RouteError(
+      f"lane {start} of map {graph.map.location} has a baseline path of one vertex: the map is "
+      "broken (a baseline path needs two vertices)"
+    )
   return RouteInfo(tuple(route), tuple(lanes), start, centerline, graph.speed_limit(start))

@@ -177,19 +177,31 @@ def _profile_design(m: int, dt: float) -> np.ndarray:
   return design
 
 
+def navsim_jerk_band(rows: int) -> np.ndarray:
+  """The "banded difference matrix" of NAVSIM's velocity fit, quirk included: (rows, rows + 1).
+
+  NAVSIM's `batch_lqr_utils._make_banded_difference_matrix` assigns `[:, 1:] = I` and then
+  `[:, :-1] = -I`; the second assignment overwrites the +1 band, so the "jerk" penalty acts on
+  -I plus a single +1 in the last row's last column, not on differences of accelerations. We copy
+  the quirk on purpose: scores must equal the leaderboard's, and a true difference matrix moves
+  the fitted velocities by up to 0.07 m/s (enough to flip comfort bounds).
+  """
+  band = np.zeros((rows, rows + 1))
+  band[:, 1:] = np.eye(rows)
+  band[:, :-1] = -np.eye(rows)
+  return band
+
+
 @functools.lru_cache(maxsize=16)
 def _velocity_fit_operator(m: int, dt: float, jerk_penalty: float) -> np.ndarray:
   """(m, m) matrix G with solution = projected_displacement @ G.T for the velocity fit.
 
   The velocity design rows of step j are (cos h_j, sin h_j) * D[j]; as cos^2 + sin^2 = 1 the
   normal matrix D^T D + jerk_penalty R^T R does not depend on the headings, and the right-hand
-  side is D^T p with p_j = cos h_j dx_j + sin h_j dy_j.
+  side is D^T p with p_j = cos h_j dx_j + sin h_j dy_j. R is NAVSIM's (`navsim_jerk_band`).
   """
   design = _profile_design(m, dt)
-  band = np.zeros((m - 2, m - 1))
-  band[:, 1:] += np.eye(m - 2)
-  band[:, :-1] -= np.eye(m - 2)
-  r_mat = np.concatenate([np.zeros((m - 2, 1)), band], axis=1)
+  r_mat = np.concatenate([np.zeros((m - 2, 1)), navsim_jerk_band(m - 2)], axis=1)
   normal = design.T @ design + jerk_penalty * (r_mat.T @ r_mat)
   # Positive definite (condition far below pinv's cut-off): the solve equals the pseudo-inverse.
   op = np.linalg.solve(normal, design.T)
