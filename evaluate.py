@@ -5,9 +5,12 @@
   python evaluate.py --split synthetic_test --baseline constant_velocity --config configs/demo.py
   python evaluate.py --split SPLIT --predictions FILE --metric {pdms,epdms} --output DIR
 
-SPLIT is a split name or a NAVSIM scene_filter YAML path. Model and baseline runs write
-scores.csv, summary.json, proposals.npz, submission.pkl and plots/ into --output (default
-<workdir>/eval/<split>_<metric>, or $NAVSIM_EXP_ROOT/evaluations/<baseline>/<split>_<metric>).
+SPLIT is a split name, or a path to a split YAML: ours (configs/splits/), one flat file with
+`data_split:` and NAVSIM's SceneFilter fields, or NAVSIM's train_test_split / scene_filter YAML.
+Split tokens without a prediction and predictions for other tokens are reported on stderr.
+Model and baseline runs write scores.csv, summary.json, proposals.npz, submission.pkl and plots/
+into --output (default <workdir>/eval/<split>_<metric>, or
+$NAVSIM_EXP_ROOT/evaluations/<baseline>/<split>_<metric>).
 `--config FILE` and `--config.a.b=value` overrides work as in train.py (a trained run's own
 config.json is the default). Reads OPENSCENE_DATA_ROOT, NUPLAN_MAPS_ROOT and NAVSIM_EXP_ROOT.
 """
@@ -96,11 +99,15 @@ def main(argv: list[str] | None = None) -> int:
   except (NavsimDataError, CheckpointError, ValueError) as e:
     print(f"error: {e}", file=sys.stderr)
     return 2
-  shown = {k: summary.get(k) for k in ("split", "metric", "tokens", "valid", "failed", "score")}
+  keys = ("split", "metric", "tokens", "valid", "failed", "missing_predictions")
+  shown = {k: summary.get(k) for k in (*keys, "unused_predictions", "score")}
   if "planner" in summary:
     shown["planner"] = summary["planner"]
     shown["output"] = str(pathlib.Path(summary["outputs"]["scores"]).parent)
   print(json.dumps(shown, indent=2))
+  # Repeated under the summary: the warnings printed at the start may have scrolled away.
+  for line in evaluate.coverage_warnings(summary, args.predictions):
+    print(line, file=sys.stderr)
   return 0
 
 

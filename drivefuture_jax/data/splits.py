@@ -10,7 +10,27 @@ scene_filter_file: path.yaml        # or: a scene_filter YAML in NAVSIM's format
 train_test_split_file: path.yaml    # optional: NAVSIM's train_test_split YAML (the mapping)
 two_stage_folder: navhard_two_stage # two-stage: folder under OPENSCENE_DATA_ROOT
 scene_filter: {...}                 # SceneFilter fields; they override the NAVSIM file's
+reactive_all_mapping: [...]         # optional: two-stage grouping written here instead
 ```
+
+A hand-written split may also be one flat file: `data_split` (+ any key above) next to NAVSIM's
+SceneFilter fields at the top level, as in NAVSIM's scene_filter YAML:
+
+```
+data_split: test
+num_history_frames: 4
+num_future_frames: 10
+frame_interval: 1
+has_route: true
+max_scenes: null
+log_names: [2021.05.12.22.00.38_veh-35_01008_01518]
+tokens: null
+include_synthetic_scenes: false
+synthetic_scene_tokens: null
+```
+
+Top-level fields override those of `navsim_split` / `scene_filter_file`; a field may not be given
+both at the top level and under `scene_filter:`. An unknown key is refused with the accepted ones.
 
 For NAVSIM's official splits the token and log lists stay in the user's NAVSIM checkout
 (`$NAVSIM_DEVKIT_ROOT/navsim/planning/script/config/common/train_test_split/`). A path to a YAML
@@ -21,6 +41,7 @@ file in NAVSIM's scene_filter or train_test_split format is accepted in place of
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import os
 import re
 from collections.abc import Mapping
@@ -48,6 +69,7 @@ _OUR_KEYS = {
   "train_test_split_file",
   "two_stage_folder",
   "scene_filter",
+  "reactive_all_mapping",
 }
 _VAR = re.compile(r"\$\{(\w+)\}|\$(\w+)")
 
@@ -233,13 +255,34 @@ def _expand(value: str, paths: NavsimPaths, base: Path) -> Path:
   return path if path.is_absolute() else (base.parent / path)
 
 
+def _unknown_keys(where: Path, unknown, accepted: set[str], what: str) -> str:
+  """'{where}: unknown {what} 'x' (did you mean 'y'?), ...' for the error messages."""
+  named = []
+  for key in sorted(str(k) for k in unknown):
+    close = difflib.get_close_matches(key, sorted(accepted), n=1, cutoff=0.7)
+    named.append(repr(key) + (f" (did you mean {close[0]!r}?)" if close else ""))
+  return f"{where}: unknown {what} {', '.join(named)}"
+
+
 def _filter_fields(raw: Mapping[str, Any], where: Path) -> dict[str, Any]:
   unknown = set(raw) - _FILTER_FIELDS - _IGNORED_KEYS
   if unknown:
     raise SplitError(
-      f"{where}: unknown scene filter keys {sorted(unknown)} (known: {sorted(_FILTER_FIELDS)})"
+      _unknown_keys(where, unknown, _FILTER_FIELDS, "scene filter keys")
+      + f"; SceneFilter fields are: {', '.join(sorted(_FILTER_FIELDS))}"
     )
   return {k: v for k, v in raw.items() if k in _FILTER_FIELDS}
+
+
+def _check_split_keys(path: Path, data: Mapping[str, Any]) -> None:
+  """Refuses keys that are neither ours nor SceneFilter fields, listing the accepted ones."""
+  unknown = set(data) - _OUR_KEYS - _FILTER_FIELDS - _IGNORED_KEYS
+  if unknown:
+    raise SplitError(
+      _unknown_keys(path, unknown, _OUR_KEYS | _FILTER_FIELDS, "keys")
+      + f". A split file takes: {', '.join(sorted(_OUR_KEYS))}; and NAVSIM's SceneFilter "
+      f"fields, at the top level or under 'scene_filter:': {', '.join(sorted(_FILTER_FIELDS))}"
+    )
 
 
 def _build_filter(fields: dict[str, Any], where: Path) -> SceneFilter:
@@ -286,22 +329,24 @@ def _from_navsim_scene_filter(path: Path, data: dict[str, Any], paths: NavsimPat
     split = _from_train_test_split(sibling, _read_yaml(sibling), paths)
     if split.sources[1].resolve() == path.resolve():
       return split
+  _check_split_keys(path, data)
   raise SplitError(
-    f"{path} is a NAVSIM scene_filter file without its train_test_split file (which names the "
-    "data_split): write a split file of ours with 'data_split:' and 'scene_filter_file: "
-    f"{path}' instead"
+    f"{path} holds SceneFilter fields but no 'data_split' (and is not next to the NAVSIM "
+    "train_test_split file that would name it): add 'data_split: <folder under navsim_logs/>' "
+    "(e.g. test, trainval) to it"
   )
 
 
 def _from_ours(path: Path, data: dict[str, Any], paths: NavsimPaths) -> Split:
-  unknown = set(data) - _OUR_KEYS
-  if unknown:
-    raise SplitError(f"{path}: unknown keys {sorted(unknown)} (known: {sorted(_OUR_KEYS)})")
+  """Our split file, nested (`scene_filter:`) or flat (SceneFilter fields at the top level)."""
+  _check_split_keys(path, data)
   if not isinstance(data.get("data_split"), str):
-    raise SplitError(f"{path}: 'data_split' (the folder under navsim_logs/) is required")
+    raise SplitError(
+      f"{path}: 'data_split' (the folder under navsim_logs/, e.g. test or trainval) is required"
+    )
   sources = [path]
   fields: dict[str, Any] = {}
-  mapping_raw = None
+  mapping_raw = mapping_where = None
   filter_file = tts_file = None
   if data.get("navsim_split"):
     filter_file, tts_file = _navsim_files(str(data["navsim_split"]), paths)
@@ -321,18 +366,32 @@ def _from_ours(path: Path, data: dict[str, Any], paths: NavsimPaths) -> Split:
     sources.append(filter_file)
   if tts_file is not None and tts_file.is_file():
     tts = _read_yaml(tts_file)
-    mapping_raw = tts.get("reactive_all_mapping")
+    mapping_raw, mapping_where = tts.get("reactive_all_mapping"), tts_file
     sources.append(tts_file)
   elif data.get("train_test_split_file"):
     raise SplitError(f"{path}: train_test_split file {tts_file} does not exist")
   inline = data.get("scene_filter") or {}
   if not isinstance(inline, dict):
     raise SplitError(f"{path}: 'scene_filter' should be a mapping of SceneFilter fields")
-  fields.update(_filter_fields(inline, path))
+  nested = _filter_fields(inline, path)
+  flat = {k: v for k, v in data.items() if k in _FILTER_FIELDS}
+  twice = sorted(set(nested) & set(flat))
+  if twice:
+    raise SplitError(
+      f"{path}: {', '.join(twice)} given both at the top level and under 'scene_filter:': keep one"
+    )
+  fields.update(nested)
+  fields.update(flat)
   scene_filter = _build_filter(fields, path)
+  if data.get("reactive_all_mapping") is not None:
+    if mapping_raw is not None:
+      raise SplitError(
+        f"{path}: reactive_all_mapping is given here and in {mapping_where}: keep one"
+      )
+    mapping_raw, mapping_where = data["reactive_all_mapping"], path
   mapping = None
   if mapping_raw is not None:
-    mapping = TwoStageMapping.from_raw(mapping_raw, str(tts_file))
+    mapping = TwoStageMapping.from_raw(mapping_raw, str(mapping_where))
     mapping.validate(scene_filter)
   return Split(
     name=str(data.get("name") or path.stem),
@@ -345,7 +404,8 @@ def _from_ours(path: Path, data: dict[str, Any], paths: NavsimPaths) -> Split:
 
 
 def load_split_file(path: str | os.PathLike, paths: NavsimPaths | None = None) -> Split:
-  """Reads a split file: ours, NAVSIM's train_test_split format, or NAVSIM's scene_filter format.
+  """Reads a split file: ours (nested or flat), NAVSIM's train_test_split format, or NAVSIM's
+  scene_filter format.
 
   Raises:
     SplitError: the file is missing or malformed, or a file it names is.

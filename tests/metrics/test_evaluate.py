@@ -241,6 +241,102 @@ def test_cli_reports_bad_predictions(world, tmp_path, monkeypatch, capsys):
   assert "0123456789abcdef" in err and "(7, 3)" in err
 
 
+@pytest.mark.parametrize(
+  ("poses", "named"),
+  [
+    (
+      [[0.0, 0.0, 0.0]] * 2 + [["hello", 0.0, 0.0]] + [[0.0, 0.0, 0.0]] * 5,
+      "'hello' (str) at [2][0]",
+    ),
+    ([[0.0, 0.0, True]] + [[0.0, 0.0, 0.0]] * 7, "True (bool) at [0][2]"),
+    ({"x": 1.0}, "{'x': 1.0} (dict)"),
+    ([[0.0, 0.0, 0.0]] * 7 + [None], "None (NoneType) at [7]"),
+    ([[0.0, 0.0, 0.0]] * 7 + [[0.0, 0.0]], "rows of lengths [3, 3, 3, 3, 3, 3, 3, 2]"),
+  ],
+)
+def test_cli_reports_non_numeric_poses(world, tmp_path, monkeypatch, capsys, poses, named):
+  _, paths = world
+  _env(monkeypatch, paths)
+  bad = tmp_path / "bad.json"
+  bad.write_text(json.dumps({"0123456789abcdef": poses}))
+  argv = ["--split", "synthetic_test", "--predictions", str(bad), "--output", str(tmp_path / "o")]
+  assert evaluate_cli.main(argv) == 2
+  err = capsys.readouterr().err
+  assert str(bad) in err and "token 0123456789abcdef" in err and named in err, err
+  assert "expected 8 rows of 3 finite numbers [x, y, heading]" in err, err
+  assert "could not convert" not in err
+
+
+def test_cli_reports_missing_and_unused_predictions(
+  world, test_split, tmp_path, monkeypatch, capsys
+):
+  # A hand-written flat split file (data_split + SceneFilter fields) holding 6 tokens.
+  _, paths = world
+  _, loader = test_split
+  _env(monkeypatch, paths)
+  chosen, others = loader.tokens[:6], loader.tokens[6:8]
+  split_file = tmp_path / "six.yaml"
+  split_file.write_text(
+    "data_split: synthetic_test\nnum_history_frames: 4\nnum_future_frames: 10\n"
+    f"frame_interval: 1\nhas_route: true\ntokens: {json.dumps(chosen)}\n"
+  )
+  human = _predictions(loader)
+  given = {t: human[t].tolist() for t in [*chosen[:4], *others]}
+  pred_file = tmp_path / "preds.json"
+  pred_file.write_text(json.dumps(given))
+  out = tmp_path / "out"
+  argv = ["--split", str(split_file), "--predictions", str(pred_file), "--output", str(out)]
+  assert evaluate_cli.main([*argv, "--no-progress"]) == 0
+  captured = capsys.readouterr()
+  shown = json.loads(captured.out)
+  assert shown["split"] == "six" and shown["tokens"] == 6 and shown["valid"] == 4
+  assert shown["missing_predictions"] == 2 and shown["unused_predictions"] == 2
+  missing_line = (
+    f"warning: 2 of 6 tokens of split six have no prediction in {pred_file} "
+    f"(e.g. {chosen[4]}, {chosen[5]})"
+  )
+  unused_line = (
+    f"warning: 2 predictions in {pred_file} are for tokens not in split six "
+    f"(e.g. {others[0]}, {others[1]}): ignored"
+  )
+  # Once when scoring starts, once under the summary.
+  assert captured.err.count(missing_line) == 2, captured.err
+  assert captured.err.count(unused_line) == 2, captured.err
+  assert "the mean scores cover the other 4 tokens only" in captured.err, captured.err
+  summary = json.loads((out / "summary.json").read_text())
+  assert summary["missing_predictions"] == 2 and summary["unused_predictions"] == 2
+  assert summary["missing_prediction_examples"] == chosen[4:]
+  assert summary["unused_prediction_examples"] == others
+  assert summary["failed_tokens"] == {t: "no prediction" for t in chosen[4:]}
+  assert summary["predictions_file"] == str(pred_file)
+  _, rows = _read_csv(out / "scores.csv")
+  assert {r["token"] for r in rows if r["valid"] == "True"} == set(chosen[:4])
+  # Predictions for another split only: said plainly.
+  pred_file.write_text(json.dumps({t: human[t].tolist() for t in others}))
+  argv[-1] = str(tmp_path / "out2")
+  assert evaluate_cli.main([*argv, "--no-progress"]) == 0
+  err = capsys.readouterr().err
+  assert f"no token of split six has a prediction in {pred_file}" in err, err
+
+
+def test_coverage_warnings_silent_when_predictions_match():
+  cov = evaluate.prediction_coverage(["a", "b"], {"b": 0, "a": 0})
+  assert cov == {
+    "missing_predictions": 0,
+    "missing_prediction_examples": [],
+    "unused_predictions": 0,
+    "unused_prediction_examples": [],
+  }
+  assert evaluate.coverage_warnings({"split": "s", "tokens": 2, **cov}) == []
+  cov = evaluate.prediction_coverage(["a", "b"], ["b", "z"])
+  lines = evaluate.coverage_warnings({"split": "s", "tokens": 2, **cov})
+  assert lines == [
+    "warning: 1 of 2 tokens of split s has no prediction (e.g. a): not scored (invalid rows, "
+    "listed in summary.json's failed_tokens); the mean scores cover the other 1 token only",
+    "warning: 1 prediction is for tokens not in split s (e.g. z): ignored",
+  ]
+
+
 def test_submission_pickle_predictions(tmp_path, test_split):
   _, loader = test_split
   preds = _predictions(loader)

@@ -13,6 +13,10 @@ NaN and weightless, as NAVSIM's one-stage script); two-stage with the partner of
 
 `load_predictions(path)` reads the JSON `{token: [[x, y, heading] x 8]}` or a NAVSIM
 submission pickle. Shapes: (8, 3) local rear-axle poses at 0.5 s per token.
+
+Split tokens without a prediction are not scored (failed, left out of the means) and predictions
+for tokens outside the split are ignored; both are printed on stderr when scoring starts, again
+under the command line's summary (`coverage_warnings`), and counted in summary.json.
 """
 
 from __future__ import annotations
@@ -21,7 +25,8 @@ import csv
 import json
 import os
 import pickle
-from collections.abc import Mapping
+import sys
+from collections.abc import Iterable, Mapping
 from pathlib import Path
 
 import numpy as np
@@ -69,12 +74,57 @@ def csv_columns(version: str, two_stage: bool) -> list[str]:
 # Predictions
 
 
+_EXPECTED_POSES = "8 rows of 3 finite numbers [x, y, heading] (local rear-axle frame, 0.5 s steps)"
+COVERAGE_EXAMPLES = 5
+"""Example tokens named for missing and unused predictions (console and summary.json)."""
+
+
+def _first_non_number(value, index: tuple[int, ...] = ()):
+  """(index, value) of the first entry of nested lists / arrays that is not a real number, or
+  None. Booleans are not numbers here."""
+  if isinstance(value, bool | np.bool_):
+    return index, value
+  if isinstance(value, int | float | np.integer | np.floating):
+    return None
+  if isinstance(value, np.ndarray):
+    if value.dtype.kind in "iuf":
+      return None
+    value = value.tolist()
+  if isinstance(value, list | tuple):
+    for i, item in enumerate(value):
+      found = _first_non_number(item, (*index, i))
+      if found is not None:
+        return found
+    return None
+  return index, value
+
+
 def _poses(token: str, value, where: str) -> np.ndarray:
-  arr = np.asarray(getattr(value, "poses", value), dtype=np.float64)
+  """Checks one prediction and returns it as float64 (8, 3).
+
+  Raises:
+    ValueError: naming `where` (the file), the token, the offending entry and what is expected.
+  """
+  value = getattr(value, "poses", value)
+  bad = _first_non_number(value)
+  if bad is not None:
+    index, item = bad
+    at = f" at {''.join(f'[{i}]' for i in index)}" if index else ""
+    raise ValueError(
+      f"{where}: token {token} has {item!r} ({type(item).__name__}){at} where a pose number "
+      f"belongs; expected {_EXPECTED_POSES}"
+    )
+  try:
+    arr = np.asarray(value, dtype=np.float64)
+  except ValueError:  # ragged nesting: rows of different lengths
+    lengths = [len(r) if isinstance(r, list | tuple) else 1 for r in value]
+    raise ValueError(
+      f"{where}: token {token} has rows of lengths {lengths}; expected {_EXPECTED_POSES}"
+    ) from None
   if arr.shape != (8, 3) or not np.all(np.isfinite(arr)):
     raise ValueError(
       f"{where}: token {token} has poses of shape {arr.shape} (or non-finite values); expected "
-      "8 finite [x, y, heading] rows (local rear-axle frame, 0.5 s steps)"
+      f"{_EXPECTED_POSES}"
     )
   return arr
 
@@ -115,6 +165,71 @@ def load_predictions(path: str | os.PathLike) -> dict[str, np.ndarray]:
     if sub.get(key):
       out.update({t: _poses(t, v, f"{path}[{key}]") for t, v in sub[key][0].items()})
   return out
+
+
+def prediction_coverage(
+  tokens: Iterable[str], predictions: Iterable[str], examples: int = COVERAGE_EXAMPLES
+) -> dict:
+  """How the predictions cover a split.
+
+  Args:
+    tokens: the split's tokens, in order.
+    predictions: the tokens that have a prediction (a mapping's keys).
+    examples: how many example tokens to keep of each kind.
+
+  Returns:
+    {"missing_predictions": split tokens without a prediction, "missing_prediction_examples":
+    the first few of them, "unused_predictions": predictions for tokens not in the split,
+    "unused_prediction_examples": the first few of those}.
+  """
+  tokens = list(tokens)
+  predicted = set(predictions)
+  in_split = set(tokens)
+  missing = [t for t in tokens if t not in predicted]
+  unused = [t for t in predictions if t not in in_split]
+  return {
+    "missing_predictions": len(missing),
+    "missing_prediction_examples": missing[:examples],
+    "unused_predictions": len(unused),
+    "unused_prediction_examples": unused[:examples],
+  }
+
+
+def coverage_warnings(summary: Mapping, source: str | os.PathLike | None = None) -> list[str]:
+  """Console lines for split tokens without predictions and predictions outside the split.
+
+  Args:
+    summary: holds "split", "tokens" and the `prediction_coverage` keys (summary.json does).
+    source: the predictions file, named in the lines when given.
+
+  Returns:
+    One "warning: ..." line per problem; empty when the predictions match the split exactly.
+  """
+  src = f" in {source}" if source is not None else ""
+  split, total = summary.get("split"), summary.get("tokens", 0)
+  missing, unused = summary.get("missing_predictions", 0), summary.get("unused_predictions", 0)
+  lines = []
+  if missing:
+    examples = ", ".join(summary.get("missing_prediction_examples", []))
+    rest = total - missing
+    lines.append(
+      f"warning: {missing} of {total} tokens of split {split} {'has' if missing == 1 else 'have'} "
+      f"no prediction{src} (e.g. {examples}): not scored (invalid rows, listed in summary.json's "
+      f"failed_tokens); the mean scores cover the other {rest} token{'s' * (rest != 1)} only"
+    )
+  if unused:
+    examples = ", ".join(summary.get("unused_prediction_examples", []))
+    lines.append(
+      f"warning: {unused} prediction{'s' * (unused != 1)}{src} "
+      f"{'is' if unused == 1 else 'are'} for tokens not in split {split} (e.g. {examples}): "
+      "ignored"
+    )
+  if total and missing == total:
+    lines.append(
+      f"warning: no token of split {split} has a prediction{src}: are they for another split? "
+      "(--split)"
+    )
+  return lines
 
 
 # ---------------------------------------------------------------------------------------------
@@ -231,8 +346,12 @@ def score_predictions(
   human_filter: str = "post_fix",
   progress: bool = True,
   traffic: str | None = None,
+  source: str | os.PathLike | None = None,
 ) -> dict:
   """Scores trajectories of a split's tokens and writes scores.csv and summary.json.
+
+  Split tokens without a prediction and predictions for other tokens are printed on stderr
+  (`coverage_warnings`) and counted in summary.json.
 
   Args:
     split: a split name, a split / NAVSIM scene_filter YAML path, or a resolved `Split`.
@@ -246,6 +365,7 @@ def score_predictions(
     progress: show progress bars.
     traffic: "log_replay" or "reactive_idm"; None picks NAVSIM's: reactive IDM traffic for
       two-stage splits (`run_pdm_score.py`), log replay otherwise.
+    source: where the predictions come from (a file), named in the warnings and summary.json.
 
   Returns:
     The summary written to summary.json (its "traffic" names the mode used).
@@ -259,7 +379,18 @@ def score_predictions(
   two_stage = mapping is not None
   loader = split.scene_loader(paths, sensors=False)
   tokens = loader.tokens
-  preds = {t: np.asarray(predictions[t], dtype=np.float64) for t in tokens if t in predictions}
+  coverage = prediction_coverage(tokens, predictions)
+  for line in coverage_warnings({"split": split.name, "tokens": len(tokens), **coverage}, source):
+    print(line, file=sys.stderr, flush=True)
+  preds = {}
+  for t in tokens:
+    if t in predictions:
+      try:
+        preds[t] = np.asarray(predictions[t], dtype=np.float64)
+      except (TypeError, ValueError) as e:
+        raise ValueError(
+          f"token {t}: prediction is not numeric ({e}); expected {_EXPECTED_POSES}"
+        ) from e
   for t, p in preds.items():
     if p.shape != (8, 3):
       raise ValueError(f"token {t}: prediction has shape {p.shape}, expected (8, 3)")
@@ -324,7 +455,9 @@ def score_predictions(
       scores.add(row)
   finally:
     scores.close()
-  summary = _summary(scores.rows, tokens, predictions, version, metric, split, mapping)
+  summary = _summary(scores.rows, tokens, coverage, version, metric, split, mapping)
+  if source is not None:
+    summary["predictions_file"] = str(source)
   summary["traffic"] = traffic
   summary["metric_cache"] = {
     "root": str(report.root),
@@ -343,7 +476,7 @@ def _geometry_nan(two_stage: bool) -> dict:
   return {c: float("nan") for c in TWO_STAGE_COLUMNS} if two_stage else {}
 
 
-def _summary(rows, tokens, predictions, version, metric, split, mapping) -> dict:
+def _summary(rows, tokens, coverage, version, metric, split, mapping) -> dict:
   valid = [rows[t] for t in tokens if t in rows and rows[t]["valid"]]
   failed = [t for t in tokens if t not in rows or not rows[t]["valid"]]
   columns = list(COLUMNS[version])
@@ -357,8 +490,7 @@ def _summary(rows, tokens, predictions, version, metric, split, mapping) -> dict
     "tokens": len(tokens),
     "valid": len(valid),
     "failed": len(failed),
-    "missing_predictions": sum(1 for t in tokens if t not in predictions),
-    "unused_predictions": sum(1 for t in predictions if t not in set(tokens)),
+    **coverage,
     "means": means,
     "_failed": failed,
   }
@@ -383,7 +515,11 @@ def _summary(rows, tokens, predictions, version, metric, split, mapping) -> dict
 
 def add_scoring_arguments(parser) -> None:
   """Adds the options shared by every way of scoring (split, metric, output, workers)."""
-  parser.add_argument("--split", required=True, help="split name or split / scene_filter YAML")
+  parser.add_argument(
+    "--split",
+    required=True,
+    help="split name, or a split YAML: ours, flat (data_split + SceneFilter fields), or NAVSIM's",
+  )
   parser.add_argument("--metric", choices=sorted(METRICS), default="epdms")
   parser.add_argument("--output", required=True, type=Path, help="folder for scores.csv etc.")
   parser.add_argument(
@@ -410,6 +546,7 @@ def run_from_predictions(args) -> dict:
   return score_predictions(
     args.split,
     load_predictions(args.predictions),
+    source=args.predictions,
     metric=args.metric,
     output_dir=args.output,
     workers=args.workers or caching.default_workers(),
