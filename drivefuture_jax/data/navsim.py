@@ -20,6 +20,7 @@ import dataclasses
 import io
 import os
 import pickle
+import pickletools
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -342,6 +343,37 @@ class _SafeUnpickler(pickle.Unpickler):
         )
       return _OPAQUE_CLASSES[key]
     raise pickle.UnpicklingError(f"refusing to load {module}.{name} from a data pickle")
+
+
+def numpy1_pickle(obj) -> bytes:
+  """Pickle bytes that numpy 1.x and numpy 2.x both load (NAVSIM pins numpy 1.23/1.24).
+
+  Used for every pickle we write in NAVSIM's formats: logs, stage-two scenes, submission.pkl.
+
+  numpy 2 pickles its arrays and scalars by reference to `numpy._core.multiarray`, a module
+  numpy 1 does not have (`ModuleNotFoundError: No module named 'numpy._core'` in NAVSIM's
+  `filter_scenes`). Real OpenScene pickles name `numpy.core.multiarray`, which numpy 2 still
+  resolves without a warning. Protocol 3 writes every global as a text GLOBAL opcode, so the
+  module names can be rewritten in place (no length prefixes or frames to fix).
+
+  Args:
+    obj: the object to pickle.
+
+  Returns:
+    The pickle (protocol 3), every `numpy._core` global renamed to `numpy.core`.
+  """
+  data = pickle.dumps(obj, protocol=3)
+  parts, last = [], 0
+  for op, arg, pos in pickletools.genops(data):
+    if op.name != "GLOBAL" or not arg.startswith("numpy._core"):
+      continue
+    module, name = arg.split(" ", 1)
+    parts.append(data[last:pos])
+    parts.append(b"c" + ("numpy.core" + module[len("numpy._core") :]).encode() + b"\n")
+    parts.append(name.encode() + b"\n")
+    last = pos + len(module) + len(name) + 3
+  parts.append(data[last:])
+  return b"".join(parts)
 
 
 def load_pickle(path: str | os.PathLike, *, what: str = "log") -> Any:

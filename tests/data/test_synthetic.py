@@ -4,24 +4,34 @@ from __future__ import annotations
 
 import csv
 import pickle
+import pickletools
 import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+import shapely
 import yaml
 from pyogrio.raw import read as ogr_read
 from shapely.geometry import Polygon
 
-from drivefuture_jax.data import synthetic
+from drivefuture_jax.data import navsim, synthetic
 from drivefuture_jax.data.synthetic import generator, traffic
+from drivefuture_jax.data.synthetic.render import CAMERA_NAMES
 from drivefuture_jax.data.synthetic.world import GREEN, LOCATIONS, RED, YELLOW, build_world
 
 REPO = Path(__file__).resolve().parents[2]
 CHECKER = REPO.parent / "shared" / "tools" / "check_format.py"
 SIZE = (160, 90)
 FRAMES = 20
+CAMERA_KEYS = {
+  "data_path",
+  "sensor2lidar_rotation",
+  "sensor2lidar_translation",
+  "cam_intrinsic",
+  "distortion",
+}
 
 
 @pytest.fixture(scope="module")
@@ -100,8 +110,9 @@ def test_same_seed_same_bytes(tmp_path):
   files_a = sorted(p.relative_to(tmp_path / "a") for p in (tmp_path / "a").rglob("*.*"))
   files_b = sorted(p.relative_to(tmp_path / "b") for p in (tmp_path / "b").rglob("*.*"))
   assert files_a == files_b and len(files_a) > 8 * FRAMES
+  assert sum(rel.suffix == ".pcd" for rel in files_a) > FRAMES
   for rel in files_a:
-    if rel.suffix == ".pkl" or rel.name.endswith("0.jpg"):
+    if rel.suffix in (".pkl", ".pcd") or rel.name.endswith("0.jpg"):
       assert (tmp_path / "a" / rel).read_bytes() == (tmp_path / "b" / rel).read_bytes(), rel
   c = generator.write_log(tmp_path / "c", 6, plan, FRAMES, SIZE, 1, 1)
   assert c.tokens != a.tokens
@@ -183,11 +194,98 @@ def test_two_stage_mapping_refers_to_existing_tokens(world_root):
         assert original["timestamp"] - by_token[initial][1]["timestamp"] == int(dt * 1e6)
         current = scene["frames"][meta["num_history_frames"] - 1]
         assert current["token"] == token and current["timestamp"] == original["timestamp"]
-        for frame in scene["frames"][: meta["num_history_frames"]]:
-          data_path = frame["camera_dict"]["cam_f0"]["data_path"]
-          assert (osr / "synthetic_hard_two_stage" / "sensor_blobs" / data_path).is_file()
+        # Every frame, history and future, has all 8 cameras and its point cloud on disk.
+        assert meta["num_future_frames"] == generator.STAGE2_FUTURE
+        assert len(scene["frames"]) == meta["num_history_frames"] + meta["num_future_frames"]
+        blobs = osr / "synthetic_hard_two_stage" / "sensor_blobs"
+        for frame in scene["frames"]:
+          assert sorted(frame["camera_dict"]) == sorted(c.lower() for c in CAMERA_NAMES)
+          for cam in frame["camera_dict"].values():
+            assert set(cam) == CAMERA_KEYS
+            assert (blobs / cam["data_path"]).is_file()
+          assert (blobs / frame["lidar_path"]).is_file()
+        stamps = [f["timestamp"] for f in scene["frames"]]
+        assert np.all(np.diff(stamps) == 500_000)
         # A plausible endpoint: near, not on, the original ego position 4 s later.
         shift = np.hypot(
           *(current["ego_status"]["ego_pose"][:2] - original["ego2global_translation"][:2])
         )
         assert shift < 3.5
+
+
+def test_every_log_frame_has_its_point_cloud(world_root):
+  osr = world_root / "openscene"
+  for split in ("synthetic_train", "synthetic_test", "synthetic_hard"):
+    for log in (osr / "navsim_logs" / split).glob("*.pkl"):
+      frames = pickle.loads(log.read_bytes())
+      for k, f in enumerate(frames):
+        assert f["lidar_path"] == f"{f['log_name']}/MergedPointCloud/{f['token']}.pcd"
+        np.testing.assert_array_equal(f["lidar2ego"], np.eye(4))
+        if k % 7:
+          continue
+        points = navsim.load_lidar_pcd(osr / "sensor_blobs" / split / f["lidar_path"])
+        assert points.shape[0] == 6 and 1000 < points.shape[1] < 5000, points.shape
+        assert np.all(np.hypot(points[0], points[1]) < 85.0)
+
+
+def test_stage_two_scenes_are_complete_and_plausible(world_root):
+  osr = world_root / "openscene"
+  (log,) = (osr / "navsim_logs" / "synthetic_hard").glob("*.pkl")
+  frames = pickle.loads(log.read_bytes())
+  assert len(frames) == generator.hard_log_frames(2) > FRAMES
+  split = yaml.safe_load((world_root / "splits" / "synthetic_hard_two_stage.yaml").read_text())
+  stage_one = [t for group in split["reactive_all_mapping"] for t in group[:2]]
+  assert len(split["reactive_all_mapping"]) == 2 and len(set(stage_one)) == len(stage_one)
+  by_time = {f["timestamp"]: f for f in frames}
+  scenes = list((osr / "synthetic_hard_two_stage" / "synthetic_scene_pickles").glob("*.pkl"))
+  assert scenes
+  drivable = {}
+  ego_local = _box(traffic.EGO_REAR_AXLE_TO_CENTER, 0.0, traffic.EGO_LENGTH, traffic.EGO_WIDTH, 0.0)
+  for path in scenes:
+    scene = pickle.loads(path.read_bytes())
+    # NAVSIM's metric cache asks for the tracked objects of iterations 0..8 (4 s at 2 Hz).
+    assert len(scene["frames"]) - scene["scene_metadata"]["num_history_frames"] >= 8
+    # The perturbed future returns to the log: its last frame is the logged ego pose.
+    last = scene["frames"][-1]
+    logged = by_time[last["timestamp"]]["ego2global_translation"][:2]
+    np.testing.assert_allclose(last["ego_status"]["ego_pose"][:2], logged, atol=1e-6)
+    # A state a planner could reach: on the drivable area and inside no other road user.
+    meta = scene["scene_metadata"]
+    if meta["map_name"] not in drivable:
+      w = build_world(next(loc for loc in LOCATIONS if loc.name == meta["map_name"]), 3)
+      drivable[meta["map_name"]] = shapely.union_all(w.layers.layers["drivable_area"][0])
+    for f in scene["frames"]:
+      x, y, yaw = f["ego_status"]["ego_pose"]
+      c, s = np.cos(yaw), np.sin(yaw)
+      ego_box = _box(
+        x + c * traffic.EGO_REAR_AXLE_TO_CENTER,
+        y + s * traffic.EGO_REAR_AXLE_TO_CENTER,
+        traffic.EGO_LENGTH,
+        traffic.EGO_WIDTH,
+        yaw,
+      )
+      assert drivable[meta["map_name"]].contains(ego_box), (path.name, f["token"])
+      for b in f["annotations"]["boxes"]:  # ego frame
+        assert not ego_local.intersects(_box(b[0], b[1], b[3], b[4], b[6])), path.name
+    # The ego never drives backwards, and its recorded speed matches its displacement.
+    poses = np.stack([f["ego_status"]["ego_pose"] for f in scene["frames"]])
+    speeds = np.array([f["ego_status"]["ego_velocity"][0] for f in scene["frames"]])
+    step = np.diff(poses[:, :2], axis=0)
+    forward = np.cos(poses[:-1, 2]) * step[:, 0] + np.sin(poses[:-1, 2]) * step[:, 1]
+    assert np.all(forward > -0.05) and np.all(speeds >= 0.0)
+    mean_speed = np.linalg.norm(step, axis=1) / 0.5
+    assert np.all(np.abs(mean_speed - 0.5 * (speeds[1:] + speeds[:-1])) < 1.5)
+
+
+def test_pickles_name_numpy_core_so_numpy_1_loads_them(world_root):
+  # NAVSIM pins numpy 1.23/1.24, which has no `numpy._core` (numpy 2's name for it).
+  pickles = sorted((world_root / "openscene").rglob("*.pkl"))
+  assert len(pickles) > 5
+  for path in pickles[:: max(1, len(pickles) // 8)]:
+    data = path.read_bytes()
+    names = [arg for op, arg, _ in pickletools.genops(data) if "GLOBAL" in op.name]
+    assert names and not [n for n in names if n.startswith("numpy._core")], path
+  obj = {"a": np.arange(3.0), "s": np.float32(2.5), "u": np.array(["car"], dtype="<U16")}
+  back = pickle.loads(navsim.numpy1_pickle(obj))
+  np.testing.assert_array_equal(back["a"], obj["a"])
+  assert back["s"] == np.float32(2.5) and back["u"].dtype == obj["u"].dtype

@@ -6,11 +6,19 @@ Layout written under `out`:
 maps/nuplan-maps-v1.0.json, maps/<location>/<version>/map.gpkg            (all 4 locations)
 openscene/navsim_logs/{synthetic_train,synthetic_test,synthetic_hard}/<log>.pkl
 openscene/sensor_blobs/<data_split>/<log>/<CAM>/<token>.jpg                 (8 cameras)
-openscene/synthetic_hard_two_stage/{openscene_meta_datas/<log>.pkl, sensor_blobs/<log>/<CAM>/*.jpg,
+openscene/sensor_blobs/<data_split>/<log>/MergedPointCloud/<token>.pcd      (LiDAR)
+openscene/synthetic_hard_two_stage/{openscene_meta_datas/<log>.pkl,
+                                    sensor_blobs/<log>/{<CAM>/*.jpg, MergedPointCloud/*.pcd},
                                     synthetic_scene_pickles/<17-hex>.pkl,
                                     synthetic_scenes_attributes.csv}
 splits/<name>.yaml, splits/scene_filter/<name>.yaml                         (NAVSIM's format)
 ```
+
+Every frame NAVSIM may load, stage 1 or stage 2, history or future, has its 8 camera images and
+its point cloud on disk. A stage-2 scene has 4 history and STAGE2_FUTURE future frames: NAVSIM's
+metric cache reads the tracked objects of every 0.5 s frame of the 4 s proposal horizon (8
+frames, v2), and 10 frames also cover v1.1's 5 s observation (the 1 s TTC extension). Logs of the
+hard split are therefore at least `hard_log_frames(groups_per_log)` long.
 
 The split files are mirrored under `openscene/splits/` so that `${OPENSCENE_DATA_ROOT}/splits`
 finds them too. Everything is a function of the seed: the same seed gives the same bytes.
@@ -27,9 +35,11 @@ import time
 from pathlib import Path
 
 import numpy as np
+import shapely
 
 from drivefuture_jax.data.synthetic import geometry as geo
 from drivefuture_jax.data.synthetic import traffic, writers
+from drivefuture_jax.data.synthetic.lidar import LidarScanner, encode_pcd
 from drivefuture_jax.data.synthetic.render import Renderer, encode_jpeg
 from drivefuture_jax.data.synthetic.world import LOCATIONS, World, build_world
 
@@ -38,6 +48,12 @@ TWO_STAGE = "synthetic_hard_two_stage"
 FRAMES_PER_SCENE = 40  # frames that share a nuPlan-style scene token (20 s)
 BASE_TIMESTAMP_US = 1_630_000_000_000_000
 STAGE1_FUTURE = 8  # navhard_two_stage's num_future_frames
+STAGE2_FUTURE = 10  # future frames of a stage-2 scene: 4 s proposal horizon + 1 s TTC extension
+STAGE2_RAMP = 4  # frames before the stage-1 endpoint over which the perturbation grows
+STAGE2_DECAY = 4  # frames after the endpoint over which it decays back to the log
+PLAUSIBLE_TRIES = 20  # perturbation draws per stage-2 pair before shrinking one to the log
+MIN_STAGE1_INDEX = 4  # the (now, prev) stage-1 scenes need 4 history frames before `prev`
+MIN_HARD_FRAMES = MIN_STAGE1_INDEX + STAGE1_FUTURE + STAGE2_FUTURE + 1
 
 
 @dataclasses.dataclass(frozen=True)
@@ -84,6 +100,19 @@ def plan_logs(num_logs: int, num_hard_logs: int) -> list[LogPlan]:
   return plans
 
 
+def hard_log_frames(groups_per_log: int) -> int:
+  """The fewest frames of a hard log.
+
+  Args:
+    groups_per_log: stage-1 scenes with stage-2 scenes in the log.
+
+  Returns:
+    Frames for that many stage-1 scenes 2 frames apart (so no (now, prev) token is in two
+    groups), each with its 4 history, its stage-1 future and its stage-2 scenes' futures.
+  """
+  return MIN_HARD_FRAMES + 2 * max(0, groups_per_log - 1)
+
+
 def log_name_of(seed: int, plan: LogPlan, num_frames: int) -> str:
   """nuPlan-style log name (date, vehicle, first and last frame)."""
   day = 1 + plan.index % 28
@@ -95,6 +124,7 @@ def log_name_of(seed: int, plan: LogPlan, num_frames: int) -> str:
 
 _WORLDS: dict = {}
 _RENDERERS: dict = {}
+_SCANNERS: dict = {}
 
 
 def _world(seed: int, location: str) -> World:
@@ -112,24 +142,37 @@ def _renderer(seed: int, location: str, size: tuple) -> Renderer:
   return _RENDERERS[key]
 
 
-def _write_images(renderer: Renderer, folder: Path, log_name: str, token: str, state, pose):
+def _scanner(seed: int, location: str, size: tuple) -> LidarScanner:
+  key = (seed, location, size)
+  if key not in _SCANNERS:
+    r = _renderer(seed, location, size)
+    _SCANNERS[key] = LidarScanner(r.world, r.labels, (r.xmin, r.ymax, r.res))
+  return _SCANNERS[key]
+
+
+def _write_sensors(
+  renderer: Renderer,
+  scanner: LidarScanner,
+  folder: Path,
+  log_name: str,
+  token: str,
+  state,
+  pose,
+) -> int:
+  """Writes the 8 camera images and the point cloud of one frame; returns the image count.
+
+  Paths are the ones `writers.openscene_frame` / `writers.camera_dict` record:
+  `<folder>/<log>/<CAM>/<token>.jpg` and `<folder>/<log>/MergedPointCloud/<token>.pcd`.
+  """
   images = renderer.render(pose, state.boxes, state.names, state.tracks, state.lights)
   for cam, img in zip(renderer.cams, images, strict=True):
     path = folder / log_name / cam.name / f"{token}.jpg"
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_bytes(encode_jpeg(img))
+  path = folder / log_name / writers.LIDAR_FOLDER / f"{token}.pcd"
+  path.parent.mkdir(parents=True, exist_ok=True)
+  path.write_bytes(encode_pcd(scanner.scan(pose, state.boxes, state.names, token)))
   return len(images)
-
-
-def _perturbed(pose, offset, fraction: float) -> tuple:
-  """Pose shifted by `fraction` of (longitudinal, lateral, yaw) in its own frame."""
-  x, y, yaw = pose
-  dlon, dlat, dyaw = (fraction * o for o in offset)
-  return (
-    x + np.cos(yaw) * dlon - np.sin(yaw) * dlat,
-    y + np.sin(yaw) * dlon + np.cos(yaw) * dlat,
-    float(geo.wrap_angle(yaw + dyaw)),
-  )
 
 
 def _ego_status(frame: dict, pose) -> dict:
@@ -143,7 +186,8 @@ def _ego_status(frame: dict, pose) -> dict:
   }
 
 
-def _stage2_frame(frame: dict, pose, token: str, camera_dict: dict, anns: dict) -> dict:
+def _stage2_frame(frame: dict, pose, token: str, log_name: str, cams: list, anns: dict) -> dict:
+  """One frame of a stage-2 scene pickle (`Scene.save_to_disk` layout), every sensor listed."""
   return {
     "token": token,
     "timestamp": frame["timestamp"],
@@ -157,15 +201,138 @@ def _stage2_frame(frame: dict, pose, token: str, camera_dict: dict, anns: dict) 
       "track_tokens": anns["track_tokens"],
     },
     "ego_status": _ego_status(frame, pose),
-    "lidar_path": None,
-    "camera_dict": camera_dict,
+    "lidar_path": writers.lidar_path(log_name, token),
+    "camera_dict": writers.camera_dict(cams, log_name, token, lower=True),
   }
+
+
+@dataclasses.dataclass(frozen=True)
+class _LogPath:
+  """The logged ego path of a log, parametrised by arc length.
+
+  Attributes:
+    cum: (F,) arc length of the ego at each frame.
+    knots: (K,) strictly increasing arc lengths (frames where the ego stood still dropped).
+    xyyaw: (K, 3) x, y and unwrapped yaw at the knots.
+  """
+
+  cum: np.ndarray
+  knots: np.ndarray
+  xyyaw: np.ndarray
+
+  @classmethod
+  def of(cls, frames: list) -> _LogPath:
+    poses = np.array([_pose(f) for f in frames], dtype=np.float64)
+    poses[:, 2] = np.unwrap(poses[:, 2])
+    cum = geo.arc_length(poses[:, :2])
+    keep = np.concatenate([[True], np.diff(cum) > 1e-6])
+    return cls(cum, cum[keep], poses[keep])
+
+  def pose(self, s: float, dlat: float, dyaw: float) -> tuple:
+    """Pose at arc length `s` on the path, shifted `dlat` to the left and turned by `dyaw`."""
+    x, y, yaw = (float(np.interp(s, self.knots, self.xyyaw[:, k])) for k in range(3))
+    return (x - np.sin(yaw) * dlat, y + np.cos(yaw) * dlat, float(geo.wrap_angle(yaw + dyaw)))
+
+
+def _pair_trajectory(frames: list, path: _LogPath, i: int, offset) -> dict:
+  """Ego poses and speeds of one stage-2 pair around the stage-1 scene with current frame `i`.
+
+  The perturbation `offset` = (longitudinal along the logged path, lateral, yaw) grows over the
+  STAGE2_RAMP frames before the stage-1 endpoint `i + 8` (the planner drifting away from the
+  log), is full at the endpoint and decays back to the log over the STAGE2_DECAY frames after
+  it (the scene's future). Progress along the path never decreases (a stopped log ego makes the
+  perturbed ego wait, not reverse), and speed and acceleration are those of that progress.
+
+  Returns:
+    Frame index -> ((x, y, yaw), speed, longitudinal acceleration), for the frames
+    `i + 8 - STAGE2_RAMP` .. `i + 8 + STAGE2_FUTURE`.
+  """
+  end = i + STAGE1_FUTURE
+  first, last = end - STAGE2_RAMP, end + STAGE2_FUTURE
+  # One frame more on each side (where the log has it) for the speed differences.
+  js = np.arange(first - 1, min(len(frames) - 1, last + 1) + 1)
+  ramp = np.where(
+    js <= end, (js - i) / STAGE1_FUTURE, np.maximum(0.0, 1.0 - (js - end) / STAGE2_DECAY)
+  )
+  s = np.clip(path.cum[js] + offset[0] * ramp, 0.0, path.cum[-1])
+  s = np.maximum.accumulate(s)
+  speed = np.gradient(s, 0.5)
+  accel = np.gradient(speed, 0.5)
+  out = {}
+  for k, j in enumerate(js):
+    if first <= j <= last:
+      pose = path.pose(float(s[k]), offset[1] * ramp[k], offset[2] * ramp[k])
+      out[int(j)] = (pose, float(speed[k]), float(np.clip(accel[k], -8.0, 8.0)))
+  return out
+
+
+def _ego_footprint(pose) -> shapely.Polygon:
+  """The ego's box (NAVSIM's Pacifica dimensions) at a rear-axle pose."""
+  x, y, yaw = pose
+  c, s = np.cos(yaw), np.sin(yaw)
+  cx, cy = x + c * traffic.EGO_REAR_AXLE_TO_CENTER, y + s * traffic.EGO_REAR_AXLE_TO_CENTER
+  half = np.array([traffic.EGO_LENGTH, traffic.EGO_WIDTH]) / 2.0
+  corners = np.array([(1, 1), (-1, 1), (-1, -1), (1, -1)]) * half
+  return shapely.Polygon(
+    np.stack(
+      [cx + c * corners[:, 0] - s * corners[:, 1], cy + s * corners[:, 0] + c * corners[:, 1]], 1
+    )
+  )
+
+
+def _object_polygons(boxes: np.ndarray) -> np.ndarray:
+  """Shapely footprints of (N, 7) object boxes."""
+  x, y, _, length, width, _, yaw = (boxes[:, k : k + 1] for k in range(7))
+  dx = np.array([1, -1, -1, 1]) * length / 2.0
+  dy = np.array([1, 1, -1, -1]) * width / 2.0
+  c, s = np.cos(yaw), np.sin(yaw)
+  return shapely.polygons(np.stack([x + c * dx - s * dy, y + s * dx + c * dy], -1))
+
+
+def _plausible_pair(frames: list, states: list, path: _LogPath, i: int, drivable, rng) -> tuple:
+  """A perturbation of one stage-2 pair whose every frame is a state a planner could reach.
+
+  Offsets are drawn until the ego's footprint stays inside the drivable area and clear of every
+  object box in all frames of the pair (an ego starting off-road or inside another car makes
+  DAC or NC fail whatever is planned); after PLAUSIBLE_TRIES draws the last one is shrunk
+  towards the log, which is plausible by construction.
+
+  Returns:
+    (offset, trajectory): (longitudinal, lateral, yaw) and `_pair_trajectory`'s mapping.
+  """
+
+  def plausible(trajectory: dict) -> bool:
+    for j, (pose, _, _) in trajectory.items():
+      footprint = _ego_footprint(pose)
+      if not drivable.contains(footprint):
+        return False
+      boxes = np.asarray(states[j].boxes).reshape(-1, 7)
+      if len(boxes) and shapely.intersects(footprint, _object_polygons(boxes)).any():
+        return False
+    return True
+
+  for _ in range(PLAUSIBLE_TRIES):
+    offset = (
+      float(rng.uniform(-2.5, 2.5)),
+      float(rng.uniform(-1.2, 1.2)),
+      float(rng.uniform(-0.12, 0.12)),
+    )
+    trajectory = _pair_trajectory(frames, path, i, offset)
+    if plausible(trajectory):
+      return offset, trajectory
+  for scale in (0.5, 0.25):
+    shrunk = tuple(scale * o for o in offset)
+    trajectory = _pair_trajectory(frames, path, i, shrunk)
+    if plausible(trajectory):
+      return shrunk, trajectory
+  return (0.0, 0.0, 0.0), _pair_trajectory(frames, path, i, (0.0, 0.0, 0.0))
 
 
 def _two_stage(
   out: Path,
   world: World,
   renderer: Renderer,
+  scanner: LidarScanner,
   log_name: str,
   frames: list,
   states: list,
@@ -173,34 +340,45 @@ def _two_stage(
   groups_per_log: int,
   pairs_per_group: int,
 ):
-  """Stage-2 scenes around plausible stage-1 endpoints of some stage-1 scenes of a log."""
+  """Stage-2 scenes around plausible stage-1 endpoints of some stage-1 scenes of a log.
+
+  Each (now, prev) pair is one perturbed ego trajectory whose frames are all rendered (8
+  cameras, LiDAR): `now` has the endpoint `i + 8` as its current frame, `prev` the frame before;
+  both have 4 history and STAGE2_FUTURE future frames, so NAVSIM can cache and score them.
+  """
   root = out / "openscene" / TWO_STAGE
   n = len(frames)
-  candidates = list(range(4, n - STAGE1_FUTURE))
+  candidates = list(range(MIN_STAGE1_INDEX, n - STAGE1_FUTURE - STAGE2_FUTURE))
   if not candidates:
     return (), (), 0
-  picks = sorted(
+  spread = sorted(
     {candidates[int(k)] for k in np.linspace(0, len(candidates) - 1, groups_per_log).round()}
   )
+  picks = []  # 2 frames apart at least, so no stage-1 token is in two groups
+  for i in spread:
+    if not picks or i - picks[-1] >= 2:
+      picks.append(i)
+  path = _LogPath.of(frames)
+  drivable = shapely.union_all(world.layers.layers["drivable_area"][0])
+  shapely.prepare(drivable)
   groups, rows, meta_frames, images = [], [], [], 0
   for i in picks:
     pairs = []
     for _ in range(pairs_per_group):
-      offset = (
-        float(rng.uniform(-2.5, 2.5)),
-        float(rng.uniform(-1.2, 1.2)),
-        float(rng.uniform(-0.12, 0.12)),
-      )
-      # Rendered frames t + 2 s .. t + 4 s, the perturbation growing towards the endpoint.
-      shared = {}
-      for j in range(i + 4, i + STAGE1_FUTURE + 1):
-        pose = _perturbed(_pose(frames[j]), offset, (j - i) / STAGE1_FUTURE)
+      offset, trajectory = _plausible_pair(frames, states, path, i, drivable, rng)
+      shared = {}  # frame index -> (token, pose, frame record)
+      for j, (pose, speed, accel) in trajectory.items():
         token = rng.bytes(9).hex()[:17]
-        images += _write_images(renderer, root / "sensor_blobs", log_name, token, states[j], pose)
+        state = dataclasses.replace(
+          states[j], ego=pose, ego_speed=speed, ego_accel=(accel, states[j].ego_accel[1])
+        )
+        images += _write_sensors(
+          renderer, scanner, root / "sensor_blobs", log_name, token, state, pose
+        )
         meta = writers.openscene_frame(
           world=world,
           cams=renderer.cams,
-          state=states[j],
+          state=state,
           ego_pose=pose,
           token=token,
           frame_idx=j,
@@ -213,23 +391,11 @@ def _two_stage(
           rng=rng,
         )
         meta_frames.append(meta)
-        cams = writers.camera_dict(renderer.cams, log_name, token, lower=True)
-        shared[j] = (token, pose, meta["anns"], cams)
+        record = _stage2_frame(meta, pose, token, log_name, renderer.cams, meta["anns"])
+        shared[j] = (token, pose, record)
       scene_tokens = []
       for now, initial in ((i + STAGE1_FUTURE, i), (i + STAGE1_FUTURE - 1, i - 1)):
-        hist = [
-          _stage2_frame(frames[j], shared[j][1], shared[j][0], shared[j][3], shared[j][2])
-          for j in range(now - 3, now + 1)
-        ]
-        future = []
-        end_pose = shared[now][1]
-        end_off = _offset_between(frames[now], end_pose)
-        for j in range(now + 1, min(n, now + 1 + STAGE1_FUTURE)):
-          decay = max(0.0, 1.0 - (j - now) / 4.0)
-          pose = _perturbed(_pose(frames[j]), end_off, decay)
-          anns = writers.annotations_in_ego_frame(states[j], pose, rng)
-          cams = {c.name.lower(): {} for c in renderer.cams}
-          future.append(_stage2_frame(frames[j], pose, rng.bytes(9).hex()[:17], cams, anns))
+        window = range(now - 3, now + STAGE2_FUTURE + 1)
         token = shared[now][0]
         scene = {
           "scene_metadata": {
@@ -238,11 +404,11 @@ def _two_stage(
             "map_name": world.location.name,
             "initial_token": token,
             "num_history_frames": 4,
-            "num_future_frames": len(future),
+            "num_future_frames": STAGE2_FUTURE,
             "corresponding_original_scene": frames[now]["token"],
             "corresponding_original_initial_token": frames[initial]["token"],
           },
-          "frames": hist + future,
+          "frames": [shared[j][2] for j in window],
           "extended_traffic_light_data": None,
           "extended_detections_tracks": None,
         }
@@ -275,17 +441,6 @@ def _pose(frame: dict) -> tuple:
   return (float(t[0]), float(t[1]), _yaw(frame))
 
 
-def _offset_between(frame: dict, pose) -> tuple:
-  """(longitudinal, lateral, yaw) of `pose` in the frame of the frame's ego pose."""
-  x, y, yaw = _pose(frame)
-  dx, dy = pose[0] - x, pose[1] - y
-  return (
-    np.cos(yaw) * dx + np.sin(yaw) * dy,
-    -np.sin(yaw) * dx + np.cos(yaw) * dy,
-    float(geo.wrap_angle(pose[2] - yaw)),
-  )
-
-
 def write_log(
   out: Path,
   seed: int,
@@ -301,7 +456,8 @@ def write_log(
     out: output root.
     seed: generation seed.
     plan: which log.
-    num_frames: 2 Hz frames in the log.
+    num_frames: 2 Hz frames in the log (a hard log has at least `hard_log_frames(groups)`, so
+      that all its stage-2 scenes have their whole future).
     image_size: (width, height) of the camera images.
     groups_per_log: stage-1 scenes with stage-2 scenes (hard logs).
     pairs_per_group: stage-2 (now, prev) pairs per stage-1 scene.
@@ -310,8 +466,11 @@ def write_log(
     The log's tokens, image count and two-stage groups.
   """
   t0 = time.perf_counter()
+  if plan.hard:
+    num_frames = max(num_frames, hard_log_frames(groups_per_log))
   world = _world(seed, plan.location)
   renderer = _renderer(seed, plan.location, tuple(image_size))
+  scanner = _scanner(seed, plan.location, tuple(image_size))
   rng = np.random.default_rng([seed, plan.index, 1])
   token_rng = np.random.default_rng([seed, plan.index, 2])
   config = traffic.HARD if plan.hard else traffic.NORMAL
@@ -344,7 +503,7 @@ def write_log(
     frame["sample_prev"] = tokens[k - 1] if k else None
     frame["sample_next"] = tokens[k + 1] if k + 1 < num_frames else None
     frames.append(frame)
-    images += _write_images(renderer, blobs, log_name, tokens[k], state, state.ego)
+    images += _write_sensors(renderer, scanner, blobs, log_name, tokens[k], state, state.ego)
   path = out / "openscene" / "navsim_logs" / plan.data_split / f"{log_name}.pkl"
   writers.write_pickle(path, frames)
   groups, rows = (), ()
@@ -353,6 +512,7 @@ def write_log(
       out,
       world,
       renderer,
+      scanner,
       log_name,
       frames,
       trace.frames,
@@ -385,7 +545,8 @@ def generate(
     num_logs: train + test logs.
     seed: generation seed (same seed, same bytes).
     image_size: (width, height) of the camera images.
-    frames_per_log: 2 Hz frames per log (at least 18 so that a 4 + 10 window fits).
+    frames_per_log: 2 Hz frames per log (at least 18 so that a 4 + 10 window fits; hard logs
+      have at least `hard_log_frames(groups_per_log)`).
     num_hard_logs: logs of the hard two-stage split (default max(1, num_logs // 4)).
     groups_per_log: stage-1 scenes with stage-2 scenes per hard log.
     pairs_per_group: stage-2 (now, prev) pairs per stage-1 scene.

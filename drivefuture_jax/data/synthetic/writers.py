@@ -11,18 +11,19 @@ from __future__ import annotations
 
 import json
 import os
-import pickle
 from pathlib import Path
 
 import numpy as np
 import shapely
 from pyogrio.raw import write as ogr_write
 
+from drivefuture_jax.data.navsim import numpy1_pickle
 from drivefuture_jax.data.synthetic import geometry as geo
 from drivefuture_jax.data.synthetic.render import CAMERA_NAMES, Camera
 from drivefuture_jax.data.synthetic.world import RED, World
 
 MAP_VERSION = "nuplan-maps-v1.0"
+LIDAR_FOLDER = "MergedPointCloud"
 ANNOTATION_RADIUS_M = 80.0
 TRAFFIC_LIGHT_RADIUS_M = 100.0
 
@@ -114,6 +115,19 @@ def camera_dict(cams: list[Camera], log_name: str, token: str, *, lower: bool = 
       "distortion": np.zeros(5),
     }
   return out
+
+
+def lidar_path(log_name: str, token: str) -> str:
+  """`lidar_path` of a frame, relative to the sensor-blob folder (OpenScene's layout).
+
+  Args:
+    log_name: the log (first path component).
+    token: frame token (the file name).
+
+  Returns:
+    `<log>/MergedPointCloud/<token>.pcd`.
+  """
+  return f"{log_name}/{LIDAR_FOLDER}/{token}.pcd"
 
 
 def annotations_in_ego_frame(state, ego_pose, rng: np.random.Generator) -> dict:
@@ -223,7 +237,7 @@ def openscene_frame(
     "vehicle_name": "synthetic-ego",
     "roadblock_ids": [str(r) for r in roadblock_ids],
     "can_bus": can_bus,
-    "lidar_path": f"{log_name}/MergedPointCloud/{token}.pcd",
+    "lidar_path": lidar_path(log_name, token),
     "lidar2ego_translation": np.zeros(3),
     "lidar2ego_rotation": np.array([1.0, 0.0, 0.0, 0.0]),
     "ego2global_translation": np.array([x, y, 0.0]),
@@ -242,10 +256,13 @@ def openscene_frame(
 
 
 def write_pickle(path: Path, obj) -> None:
-  """Pickles `obj` to `path` (atomically: a partial file never has the final name)."""
+  """Pickles `obj` to `path` so that numpy 1 and 2 read it (`navsim.numpy1_pickle`).
+
+  Written atomically: a partial file never has the final name.
+  """
   path.parent.mkdir(parents=True, exist_ok=True)
   tmp = path.with_name(path.name + ".tmp")
-  tmp.write_bytes(pickle.dumps(obj, protocol=4))
+  tmp.write_bytes(numpy1_pickle(obj))
   os.replace(tmp, path)
 
 
@@ -345,9 +362,11 @@ def write_split(
 
 __all__ = [
   "CAMERA_NAMES",
+  "LIDAR_FOLDER",
   "MAP_VERSION",
   "annotations_in_ego_frame",
   "camera_dict",
+  "lidar_path",
   "openscene_frame",
   "traffic_lights_near",
   "write_maps",
