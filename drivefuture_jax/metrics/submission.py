@@ -7,10 +7,9 @@ pickling, so that NAVSIM's tooling loads the file as its own objects.
 
 Shapes: poses (8, 3) local rear-axle (x, y, heading) at 0.5 s, float32.
 
-The file loads under numpy 1.x and 2.x alike (NAVSIM pins numpy 1.x): `dump_portable` pickles
-numpy arrays as `numpy.ndarray` + `ndarray.__setstate__` and numpy scalars as Python numbers,
-so the pickle names only `numpy.ndarray` and `numpy.dtype`, never numpy 2's `numpy._core.*`
-(numpy's own reduction does, and numpy 1.x cannot import those). Protocol 4 (Python >= 3.4).
+The file loads under numpy 1.x and 2.x alike (NAVSIM pins numpy 1.x): it is written with
+`navsim.numpy1_pickle`, which names numpy's array reconstruction `numpy.core.multiarray` (as
+numpy 1 pickles do, and numpy 2 still reads quietly) instead of numpy 2's `numpy._core`.
 """
 
 from __future__ import annotations
@@ -26,50 +25,11 @@ from collections.abc import Mapping
 
 import numpy as np
 
+from drivefuture_jax.data.navsim import numpy1_pickle
+
 _TRAJ_MODULE = "navsim.common.dataclasses"
 _SAMPLING_MODULE = "nuplan.planning.simulation.trajectory.trajectory_sampling"
 TEAM_FIELDS = ("team_name", "authors", "email", "institution", "country / region")
-PICKLE_PROTOCOL = 4
-"""Pickle protocol of submission.pkl (readable by every Python 3 NAVSIM runs on)."""
-
-
-def _reduce_array(arr: np.ndarray):
-  """(numpy.ndarray, ((0,), dtype), state): what numpy's `_reconstruct` reduction does, with
-  the class itself as the callable (the same name in numpy 1.x and 2.x)."""
-  if arr.dtype.hasobject or arr.dtype.fields is not None:
-    raise TypeError(
-      f"submission.pkl: cannot pickle a numpy array of dtype {arr.dtype} portably; poses must "
-      "be numeric (float32) arrays"
-    )
-  arr = np.asarray(arr, order="C")
-  shape = tuple(int(n) for n in arr.shape)
-  return np.ndarray, ((0,), arr.dtype), (1, shape, arr.dtype, False, arr.tobytes())
-
-
-class _PortablePickler(pickle.Pickler):
-  """A pickler whose numpy objects reference only names numpy 1.x and 2.x both define."""
-
-  def reducer_override(self, obj):
-    if isinstance(obj, np.ndarray):
-      return _reduce_array(obj)
-    if isinstance(obj, np.number | np.bool_):
-      value = obj.item()
-      return type(value), (value,)
-    return NotImplemented
-
-
-def dump_portable(obj, file) -> None:
-  """Pickles `obj` into the binary file object `file` so that numpy 1.x and 2.x both load it.
-
-  Args:
-    obj: any picklable object; numpy arrays in it must have numeric or bool dtypes (numpy
-      scalars become Python numbers).
-    file: a file object opened for binary writing.
-
-  Raises:
-    TypeError: an array has an object or structured dtype.
-  """
-  _PortablePickler(file, protocol=PICKLE_PROTOCOL).dump(obj)
 
 
 def _make_standins():
@@ -165,8 +125,9 @@ def write_submission(
         raise ValueError("v2 submissions need both first and second stage predictions")
       sub["first_stage_predictions"] = [_trajectories(first_stage_predictions, traj, samp, real)]
       sub["second_stage_predictions"] = [_trajectories(second_stage_predictions, traj, samp, real)]
-    with open(path, "wb") as f:
-      dump_portable(sub, f)
+    data = numpy1_pickle(sub)
+  with open(path, "wb") as f:
+    f.write(data)
 
 
 def read_submission_poses(path: str | os.PathLike) -> dict:

@@ -5,7 +5,6 @@ numpy 1.x (no `numpy._core`). Setting NUMPY1_PYTHON to a Python with numpy < 2 a
 written files there, with stand-in NAVSIM classes on its path.
 """
 
-import io
 import os
 import pickle
 import pickletools
@@ -26,6 +25,7 @@ ALLOWED_MODULES = {
   "builtins",
   "copyreg",
   "numpy",
+  "numpy.core.multiarray",
   "navsim.common.dataclasses",
   "nuplan.planning.simulation.trajectory.trajectory_sampling",
 }
@@ -88,8 +88,8 @@ def test_pickle_names_only_modules_numpy1_has(tmp_path):
     found = set(pickle_globals(path.read_bytes()))
     modules = {m for m, _ in found}
     assert modules <= ALLOWED_MODULES, (path, modules)
-    assert not any(m.startswith("numpy.") for m in modules), modules
-    assert {n for m, n in found if m == "numpy"} <= {"ndarray", "dtype"}, found
+    assert not any(m.startswith("numpy._core") for m in modules), modules
+    assert {n for m, n in found if m == "numpy.core.multiarray"} <= {"_reconstruct", "scalar"}
     assert ("navsim.common.dataclasses", "Trajectory") in found
 
 
@@ -119,31 +119,6 @@ def test_round_trip_here_is_exact_and_quiet(tmp_path):
   assert traj.poses.shape == (8, 3) and traj.poses.flags.writeable
   assert traj.trajectory_sampling.num_poses == 8
   assert {k: raw[k] for k in submission.TEAM_FIELDS} == TEAM
-
-
-def test_dump_portable_arrays_and_scalars():
-  base = np.arange(24, dtype=np.float64).reshape(4, 6)
-  obj = {
-    "strided": base[:, ::2],
-    "fortran": np.asfortranarray(base),
-    "scalar0d": np.array(3.5, np.float32),
-    "empty": np.zeros((0, 3), np.int64),
-    "bool": np.array([True, False]),
-    "big_endian": np.arange(3, dtype=">i4"),
-    "np_scalars": [np.float32(1.5), np.int64(7), np.bool_(True)],
-  }
-  buffer = io.BytesIO()
-  submission.dump_portable(obj, buffer)
-  data = buffer.getvalue()
-  assert {m for m, _ in pickle_globals(data)} <= {"builtins", "numpy"}
-  back = pickle.loads(data)
-  for key in ("strided", "fortran", "scalar0d", "empty", "bool", "big_endian"):
-    np.testing.assert_array_equal(back[key], obj[key])
-    # ndarray.__setstate__ restores a non-native byte order as native (numpy's pickles too).
-    assert back[key].dtype == obj[key].dtype.newbyteorder("=") and back[key].shape == obj[key].shape
-  assert back["np_scalars"] == [1.5, 7, True]
-  with pytest.raises(TypeError, match="dtype object"):
-    submission.dump_portable(np.array([None]), io.BytesIO())
 
 
 _SAMPLING_STUB = """
