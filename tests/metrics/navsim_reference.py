@@ -725,3 +725,259 @@ def score(
     m["simulated_states"] = states
     out.append(m)
   return out
+
+
+# ----------------------------------------------------------------------------------------------
+# PDM-Closed (PDMObservation.update, PDMObjectManager, PDMPath, PDMGenerator, BatchIDMPolicy),
+# one lateral path, one step and one proposal at a time. It reads the builder's scene inputs
+# (the current frame's objects, the centerline, the red lights) and not our metric cache's
+# PDM-Closed arrays; the proposals are scored with the scorer above against PDM-Closed's own
+# observation.
+
+IDM = dict(min_gap=1.0, headway=1.5, accel_max=1.5, decel_max=3.0, exponent=10)
+SPEED_FRACTIONS = (0.2, 0.4, 0.6, 0.8, 1.0)
+LATERAL_OFFSETS = (-1.0, 1.0)
+TRAJECTORY_POSES = 50
+MAX_OBJECTS = {0: 50, 1: 25, 2: 10}  # vehicle, pedestrian, bicycle; static objects: 50
+CLASSES = ("vehicle", "pedestrian", "bicycle", "ego")
+
+
+class ReferencePath:
+  """`PDMPath`: scipy's interp1d over cumulative vertex distance, shapely's line projection."""
+
+  def __init__(self, poses):
+    from scipy.interpolate import interp1d
+
+    self.poses = [tuple(p) for p in poses]
+    arr = np.array(self.poses, dtype=np.float64)
+    arr[:, 2] = np.unwrap(arr[:, 2])
+    self.states = arr
+    self.progress = np.cumsum(np.append(0.0, np.hypot(np.diff(arr[:, 0]), np.diff(arr[:, 1]))))
+    self.linestring = LineString(arr[:, :2])
+    self.interp = interp1d(self.progress, arr, axis=0)
+    self.length = self.progress[-1]
+
+  def interpolate(self, distances):
+    out = self.interp(np.clip(distances, 1e-5, self.length))
+    out[..., 2] = normalize_angle(out[..., 2])
+    out[np.isnan(out)] = 0.0
+    return out
+
+  def substring(self, start, end):
+    from shapely.ops import substring
+
+    start, end = np.clip(start, 0.0, self.length), np.clip(end, 0.0, self.length)
+    inside = (start <= self.progress) & (self.progress <= end)
+    if inside.sum() > 1:
+      return LineString(self.states[inside, :2])
+    return substring(self.linestring, start, end)
+
+
+def _baseline_headings(line):
+  """nuPlan's discrete-path headings: towards the next vertex, the last one repeated."""
+  out = []
+  for i in range(len(line)):
+    j = min(i, len(line) - 2)
+    out.append(np.arctan2(line[j + 1][1] - line[j][1], line[j + 1][0] - line[j][0]))
+  return out
+
+
+def _footprint(pose) -> Polygon:
+  x, y, h = pose
+  return box_polygon(
+    x + REAR_AXLE_TO_CENTER * np.cos(h), y + REAR_AXLE_TO_CENTER * np.sin(h), h,
+    2 * HALF_LENGTH, 2 * HALF_WIDTH,
+  )  # fmt: skip
+
+
+def closed_loop_observation(inputs, num_steps: int):
+  """(per-step OccupancyMap list, objects, collided tokens, red-light tokens) of `update`."""
+  frame = inputs.agents[inputs.current]
+  ego_pose = inputs.ego_poses[inputs.current]
+  centre = np.array(ego_pose[:2]) + REAR_AXLE_TO_CENTER * np.array(
+    [np.cos(ego_pose[2]), np.sin(ego_pose[2])]
+  )
+  static, dynamic = [], {c: [] for c in MAX_OBJECTS}
+  for box, vel, tok, name in zip(
+    frame.boxes, frame.velocity, frame.track_ids, frame.names, strict=True
+  ):
+    cls = CLASSES.index(name) if name in CLASSES else len(CLASSES)
+    dist = float(np.hypot(box[0] - centre[0], box[1] - centre[1]))
+    if name == "ego" or dist > 100.0:
+      continue
+    (dynamic[cls] if cls in dynamic else static).append((dist, str(tok), box, vel, cls))
+  chosen = sorted(static, key=lambda e: e[0])[:50]
+  for cls, limit in MAX_OBJECTS.items():
+    chosen += sorted(dynamic[cls], key=lambda e: e[0])[:limit]
+  objects, movers = {}, []
+  for _, tok, box, vel, cls in chosen:
+    speed = float(np.hypot(vel[0], vel[1]))
+    agent = cls < AGENT_CLASS_COUNT
+    objects[tok] = TrackedObject(tok, agent, cls, speed)
+    if agent:
+      forward = abs(normalize_angle(box[2] - np.arctan2(vel[1], vel[0]))) < np.pi / 2
+      heading = box[2] if forward else normalize_angle(box[2] + np.pi)
+      movers.append((np.cos(heading) * speed, np.sin(heading) * speed))
+    else:
+      movers.append((0.0, 0.0))
+  headings = {tok: box[2] for _, tok, box, _, _ in chosen}
+  red = []
+  by_id = {p.id: p for p in inputs.map_polygons if p.kind == "lane_connector"}
+  for cid, is_red in inputs.traffic_lights[0] if inputs.traffic_lights else ():
+    p = by_id.get(str(cid))
+    if is_red and p is not None and p.roadblock_id in inputs.route_roadblock_ids:
+      red.append((f"{RED_LIGHT}_{cid}", p.polygon))
+  samples = []
+  for sample in range(0, 50 + 2, 2):
+    tokens, polys = [], []
+    for (_, tok, box, _, _), (dx, dy) in zip(chosen, movers, strict=True):
+      tokens.append(tok)
+      polys.append(box_polygon(box[0] + sample * DT * dx, box[1] + sample * DT * dy, *box[2:]))
+    for tok, poly in red:
+      tokens.append(tok)
+      polys.append(poly)
+    samples.append(OccupancyMap(tokens, polys, STRtree(polys, node_capacity=10)))
+  maps = [samples[t // 2] for t in range(max(num_steps, 52))]
+  ego_poly = _footprint(ego_pose)
+  collided = set()
+  for g in maps[0].tree.query(ego_poly, predicate="intersects"):
+    tok = maps[0].tokens[g]
+    if RED_LIGHT in tok and not ego_poly.within(maps[0].polygons[g]):
+      continue
+    collided.add(tok)
+  return maps, objects, collided, headings
+
+
+def pdm_closed_proposals(inputs, maps, objects, collided, headings):
+  """(15, 51, 3) state array after `generate_proposals` (steps 0..40 filled) and a function
+  `extend(best)` that runs `generate_trajectory` for the selected proposal."""
+  line = np.asarray(inputs.centerline, dtype=np.float64)
+  if line.shape[1] == 2:
+    line = np.column_stack([line, _baseline_headings(line)])
+  base = ReferencePath(line)
+  paths = [base]
+  for offset in LATERAL_OFFSETS:
+    shifted = []
+    for x, y, h in base.poses:
+      theta = h + np.pi / 2
+      shifted.append((x + np.cos(theta) * offset, y + np.sin(theta) * offset, h))
+    paths.append(ReferencePath(shifted))
+  limit = inputs.speed_limit if inputs.speed_limit is not None else 15.0
+  targets = [f * limit for f in SPEED_FRACTIONS]
+  proposals = [(lat, lon) for lat in range(len(paths)) for lon in range(len(targets))]
+  n, t_all = len(proposals), TRAJECTORY_POSES + 1
+  state = np.zeros((n, t_all, 3))
+  idm = np.zeros((n, t_all, 2))
+  lead = np.zeros((n, t_all, 3))
+  corridors = {}
+  ego_pose = inputs.ego_poses[inputs.current]
+  ego_v = float(inputs.ego_velocity[inputs.current][0])
+
+  def batch(lat):
+    return [i for i, (la, _) in enumerate(proposals) if la == lat]
+
+  def corridor(lat, idx0):
+    if lat not in corridors:
+      start = idm[idx0, 0, 0]
+      ahead = paths[lat].substring(start, start + abs(max(targets)) * TRAJECTORY_POSES * DT)
+      corridors[lat] = ahead.buffer(HALF_WIDTH, cap_style="square")
+    return corridors[lat]
+
+  def update_leads(lat, idcs, t):
+    if t % 2:
+      for i in idcs:
+        lead[i, t] = lead[i, t - 1]
+      return
+    occ = maps[t]
+    hits = [occ.tokens[g] for g in occ.tree.query(corridor(lat, idcs[0]), predicate="intersects")]
+    progress = {}
+    for tok in hits:
+      if tok not in collided:
+        poly = occ.polygons[occ.tokens.index(tok)]
+        progress[tok] = paths[lat].linestring.project(poly.centroid)
+    record = np.zeros(3)
+    for i in idcs:
+      current = idm[i, t - 1, 0]
+      ahead = {tok: p for tok, p in progress.items() if p > current}
+      if ahead:
+        ego_poly = _footprint(state[i, t - 1])
+        dists = [ego_poly.distance(occ.polygons[occ.tokens.index(tok)]) for tok in ahead]
+        k = int(np.argmin(dists))
+        tok = list(ahead)[k]
+        record[0] = current + dists[k]
+        if RED_LIGHT not in tok:
+          obj = objects[tok]
+          if obj.is_agent:
+            rel = normalize_angle(headings[tok] - state[i, t - 1, 2])
+            record[1] = np.cos(rel) * obj.speed
+          else:
+            record[1] = 0.0
+      else:
+        record[0] = paths[lat].length
+        record[2] = 2 * HALF_LENGTH / 2
+      lead[i, t] = record
+
+  def propagate(idcs, t):
+    for i in idcs:
+      x, v = idm[i, t - 1]
+      x_lead, v_lead, rear = lead[i, t]
+      target = targets[proposals[i][1]]
+      s_star = (
+        IDM["min_gap"]
+        + v * IDM["headway"]
+        + (v * (v - v_lead)) / (2 * np.sqrt(IDM["accel_max"] * IDM["decel_max"]))
+      )
+      s_alpha = max(x_lead - x - rear, IDM["min_gap"])
+      v_dot = IDM["accel_max"] * (1 - (v / target) ** IDM["exponent"] - (s_star / s_alpha) ** 2)
+      v_dot = float(np.clip(v_dot, -IDM["decel_max"], IDM["accel_max"]))
+      idm[i, t] = (x + DT * v, v + DT * v_dot)
+
+  def unroll(lat, idcs, steps):
+    for t in steps:
+      update_leads(lat, idcs, t)
+      propagate(idcs, t)
+      for i in idcs:
+        state[i, t] = paths[lat].interpolate(idm[i, t, 0])
+
+  for lat in range(len(paths)):
+    idcs = batch(lat)
+    s0 = paths[lat].linestring.project(Point(ego_pose[:2]))
+    for i in idcs:
+      idm[i, 0] = (s0, ego_v)
+      state[i, 0] = paths[lat].interpolate(s0)
+    unroll(lat, idcs, range(1, NUM_POSES + 1))
+
+  def extend(best):
+    unroll(proposals[best][0], [best], range(NUM_POSES + 1, TRAJECTORY_POSES + 1))
+    return state[best].copy()
+
+  return state[:, : NUM_POSES + 1].copy(), extend
+
+
+def pdm_closed_trajectory(inputs, cache) -> np.ndarray:
+  """(51, 3) PDM-Closed trajectory of a token, selected as `AbstractPDMClosedPlanner` does."""
+  num_steps = cache.agent_boxes.shape[0]
+  maps, objects, collided, headings = closed_loop_observation(inputs, num_steps)
+  proposals, extend = pdm_closed_proposals(inputs, maps, objects, collided, headings)
+  scene = Scene(cache)
+  # The scorer starts with the collided tokens as already hit: leaving them out is the same.
+  scene.observation = []
+  for occ in maps[:num_steps]:
+    keep = [i for i, tok in enumerate(occ.tokens) if tok not in collided]
+    if scene.version == "v1":
+      keep = [i for i in keep if RED_LIGHT not in occ.tokens[i]]
+    polys = [occ.polygons[i] for i in keep]
+    scene.observation.append(OccupancyMap([occ.tokens[i] for i in keep], polys, STRtree(polys)))
+  scene.objects = objects
+  rows = []
+  for p in proposals:
+    states = np.zeros((NUM_POSES + 1, 11))
+    states[:, :3] = p
+    rows.append(proposal_metrics(scene, simulate(states, scene.ego_state), history=False))
+  progress = normalised_progress(rows, scene.version)
+  scores = []
+  for m, ep in zip(rows, progress, strict=True):
+    m["ego_progress"] = ep
+    m["multiplicative_metrics_prod"] = _prod(m, scene.version)
+    scores.append(_weighted_score(m, scene.version))
+  return extend(int(np.argmax(scores)))

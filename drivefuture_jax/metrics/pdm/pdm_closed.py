@@ -199,11 +199,13 @@ class ClosedLoopObservation:
 
 def ego_footprints(poses: np.ndarray, vehicle: VehicleParameters = PACIFICA) -> np.ndarray:
   """(...,) shapely ego boxes of rear-axle poses (..., 3) (`CarFootprint.build_from_rear_axle`)."""
-  h = poses[..., 2]
-  cx = poses[..., 0] + vehicle.rear_axle_to_center * np.cos(h)
-  cy = poses[..., 1] + vehicle.rear_axle_to_center * np.sin(h)
-  corners = geometry.box_corners(cx, cy, h, vehicle.length, vehicle.width)
-  return shapely.polygons(corners)
+  c, s = np.cos(poses[..., 2]), np.sin(poses[..., 2])
+  # Corners front-left, rear-left, rear-right, front-right around the box centre.
+  lon = vehicle.rear_axle_to_center + np.array([1.0, -1.0, -1.0, 1.0]) * (vehicle.length / 2)
+  lat = np.array([1.0, 1.0, -1.0, -1.0]) * (vehicle.width / 2)
+  x = poses[..., 0, None] + lon * c[..., None] - lat * s[..., None]
+  y = poses[..., 1, None] + lon * s[..., None] + lat * c[..., None]
+  return shapely.polygons(np.stack([x, y], -1))
 
 
 def _nearest(candidates: np.ndarray, dist: np.ndarray, limit: int) -> np.ndarray:
@@ -353,80 +355,100 @@ class PDMClosedGenerator:
       ahead = path.substring(s0, s0 + horizon)
       corridors.append(shapely.buffer(ahead, vehicle.width / 2, cap_style="square"))
     self.corridors = np.array(corridors, dtype=object)
+    # Progress of every object's centroid along each path at every forecast sample (S, N).
+    self.object_progress = [path.project(observation.centroids) for path in self.paths]
+    self._approach = 2 * np.sqrt(config.accel_max * config.decel_max)
     self._unrolled = False
 
   def proposals(self) -> np.ndarray:
     """(P, proposal_poses + 1, 3) proposal poses (global rear axle, 0.1 s)."""
-    rows = np.arange(len(self.targets))
-    for t in range(1, self.config.proposal_poses + 1):
+    rows = slice(None)
+    end = self.config.proposal_poses + 1
+    for t in range(1, end):
       self._step(rows, t)
+    self._set_poses(rows, slice(1, end))
     self._unrolled = True
-    return self.poses[:, : self.config.proposal_poses + 1].copy()
+    return self.poses[:, :end].copy()
 
   def trajectory(self, best: int) -> np.ndarray:
     """(trajectory_poses + 1, 3) poses of proposal `best`, unrolled to the trajectory horizon."""
     if not self._unrolled:
       raise RuntimeError("PDMClosedGenerator.trajectory: call proposals() first")
-    rows = np.array([best])
-    for t in range(self.config.proposal_poses + 1, self.config.trajectory_poses + 1):
+    rows = slice(best, best + 1)
+    start, end = self.config.proposal_poses + 1, self.config.trajectory_poses + 1
+    for t in range(start, end):
       self._step(rows, t)
+    self._set_poses(rows, slice(start, end))
     return self.poses[best].copy()
 
-  def _step(self, rows: np.ndarray, t: int) -> None:
+  def _step(self, rows: slice, t: int) -> None:
     if t % self.config.leading_agent_update_rate:
       self.lead[rows, t] = self.lead[rows, t - 1]
     else:
+      self._set_poses(rows, slice(t - 1, t))
       self._update_leads(rows, t)
     self._propagate(rows, t)
-    for i, path in enumerate(self.paths):
-      sel = rows[self.path_of[rows] == i]
-      if len(sel):
-        self.poses[sel, t] = path.interpolate(self.progress[sel, t])
 
-  def _update_leads(self, rows: np.ndarray, t: int) -> None:
+  def _set_poses(self, rows: slice, steps: slice) -> None:
+    """Poses of `rows` at `steps` from their progress (poses are only read where needed)."""
+    for i, path in enumerate(self.paths):
+      sel = np.flatnonzero(self.path_of[rows] == i) + (rows.start or 0)
+      if len(sel):
+        self.poses[sel, steps] = path.interpolate(self.progress[sel, steps])
+
+  def _update_leads(self, rows: slice, t: int) -> None:
     obs = self.obs
     k = obs.sample(t)
-    used = np.unique(self.path_of[rows])
+    path_of = self.path_of[rows]
+    used = np.unique(path_of)
     hits = obs.trees[k].query(self.corridors[used], predicate="intersects")
-    ego_polys = ego_footprints(self.poses[rows, t - 1], self.vehicle)
+    prev = self.poses[rows, t - 1]
+    current = self.progress[rows, t - 1]
+    ego_polys = ego_footprints(prev, self.vehicle)
+    lead = np.empty((len(path_of), 3))
+    half_length = self.vehicle.length / 2
     for i in used:
       path = self.paths[i]
+      sel = np.flatnonzero(path_of == i)
       cand = hits[1][used[hits[0]] == i]
       cand = cand[~obs.collided[cand]]
-      sel = np.flatnonzero(self.path_of[rows] == i)
+      n = len(sel)
       if len(cand):
-        prog = path.project(obs.centroids[k, cand])
+        prog = self.object_progress[i][k, cand]
         dist = shapely.distance(ego_polys[sel][:, None], obs.polygons[k, cand][None, :])
-      record = np.zeros(3)  # one record for the path's proposals, as NAVSIM reuses it
-      for j, r in zip(sel, rows[sel], strict=True):
-        current = self.progress[r, t - 1]
-        ahead = np.flatnonzero(prog > current) if len(cand) else np.zeros(0, dtype=np.int64)
-        if len(ahead):
-          nearest = ahead[np.argmin(dist[np.flatnonzero(sel == j)[0], ahead])]
-          record[0] = current + dist[np.flatnonzero(sel == j)[0], nearest]
-          o = cand[nearest]
-          if not obs.is_red_light[o]:
-            relative = normalize_angle(obs.heading[o] - self.poses[r, t - 1, 2])
-            record[1] = np.cos(relative) * obs.speed[o]
+        ahead = prog[None, :] > current[sel, None]
+        masked = np.where(ahead, dist, np.inf)
+        nearest = np.argmin(masked, axis=1)  # the first nearest, in the occupancy map's order
+        has = ahead.any(axis=1)
+        gap = masked[np.arange(n), nearest]
+        obj = cand[nearest]
+        relative = normalize_angle(obs.heading[obj] - prev[sel, 2])
+        speed = np.cos(relative) * obs.speed[obj]
+        red = obs.is_red_light[obj]
+      else:
+        has = np.zeros(n, dtype=bool)
+      # One record for the path's proposals, as NAVSIM reuses it: unset fields carry over.
+      r0 = r1 = r2 = 0.0
+      for j in range(n):
+        if has[j]:
+          r0 = current[sel[j]] + gap[j]
+          if not red[j]:
+            r1 = speed[j]
         else:
-          record[0] = path.length
-          record[2] = self.vehicle.length / 2
-        self.lead[r, t] = record
+          r0, r2 = path.length, half_length
+        lead[sel[j]] = (r0, r1, r2)
+    self.lead[rows, t] = lead
 
-  def _propagate(self, rows: np.ndarray, t: int) -> None:
+  def _propagate(self, rows: slice, t: int) -> None:
     """One explicit-Euler IDM step (`BatchIDMPolicy.propagate`)."""
     c = self.config
     x, v = self.progress[rows, t - 1], self.velocity[rows, t - 1]
-    x_lead, v_lead, rear = self.lead[rows, t, 0], self.lead[rows, t, 1], self.lead[rows, t, 2]
-    target = self.targets[rows]
-    s_star = (
-      c.min_gap_to_lead_agent
-      + v * c.headway_time
-      + (v * (v - v_lead)) / (2 * np.sqrt(c.accel_max * c.decel_max))
-    )
-    s_alpha = np.maximum(x_lead - x - rear, c.min_gap_to_lead_agent)
+    lead = self.lead[rows, t]
+    s_star = c.min_gap_to_lead_agent + v * c.headway_time + (v * (v - lead[:, 1])) / self._approach
+    s_alpha = np.maximum(lead[:, 0] - x - lead[:, 2], c.min_gap_to_lead_agent)
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-      v_dot = c.accel_max * (1 - (v / target) ** c.acceleration_exponent - (s_star / s_alpha) ** 2)
-    v_dot = np.clip(v_dot, -c.decel_max, c.accel_max)
+      v_dot = c.accel_max * (
+        1 - (v / self.targets[rows]) ** c.acceleration_exponent - (s_star / s_alpha) ** 2
+      )
     self.progress[rows, t] = x + c.dt * v
-    self.velocity[rows, t] = v + c.dt * v_dot
+    self.velocity[rows, t] = v + c.dt * np.clip(v_dot, -c.decel_max, c.accel_max)
