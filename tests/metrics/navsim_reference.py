@@ -78,12 +78,36 @@ def normalize_angle(a):
 # Trajectory interpolation (pdm_score.transform_trajectory + get_trajectory_as_array)
 
 
-def proposal_states(ego_state: np.ndarray, local_poses: np.ndarray) -> np.ndarray:
+def _sample_times(start_us: int, last_us: int) -> list[int]:
+  """`get_trajectory_as_array`'s 41 microsecond times: float seconds since the epoch, truncated."""
+  start_s = start_us * 1e-6
+  out = []
+  for t in np.arange(0.0, NUM_POSES * DT + DT, DT):
+    out.append(min(max(int((t + start_s) * 1e6), start_us), last_us))
+  return out
+
+
+def _interp_states(key_us, key_xy, key_h, times) -> np.ndarray:
+  """(len(times), 11) states interpolated like nuPlan's InterpolatedTrajectory."""
+  from scipy.interpolate import interp1d
+
+  key_us = np.asarray(key_us, dtype=np.float64)
+  fx = interp1d(key_us, np.asarray(key_xy), axis=0)
+  fh = interp1d(key_us, np.unwrap(np.asarray(key_h)), axis=0)
+  out = np.zeros((len(times), 11))
+  for i, t in enumerate(times):
+    out[i, :2] = fx(float(t))
+    out[i, 2] = normalize_angle(fh(float(t)))
+  return out
+
+
+def proposal_states(ego_state: np.ndarray, local_poses: np.ndarray, start_us: int = 0):
   """(41, 11) states of the agent's 8 local poses, sampled every 0.1 s like NAVSIM.
 
   The poses become global (`relative_to_absolute_poses`), are prefixed by the initial ego state
-  and interpolated linearly in time, headings through an unwrapped angle interpolator; only the
-  poses feed the LQR tracker.
+  and stamped with `_get_fixed_timesteps`' times, then interpolated linearly in time (headings
+  through an unwrapped angle interpolator) at `get_trajectory_as_array`'s times; only the poses
+  feed the LQR tracker.
   """
   x0, y0, h0 = ego_state[:3]
   c, s = np.cos(h0), np.sin(h0)
@@ -92,23 +116,17 @@ def proposal_states(ego_state: np.ndarray, local_poses: np.ndarray) -> np.ndarra
   for px, py, ph in local_poses:
     key_xy.append((x0 + c * px - s * py, y0 + s * px + c * py))
     key_h.append(normalize_angle(h0 + ph))
-  key_t = np.arange(len(key_xy)) * 0.5
-  key_xy = np.asarray(key_xy)
-  key_h = np.unwrap(np.asarray(key_h))
-  out = np.zeros((NUM_POSES + 1, 11))
-  for i in range(NUM_POSES + 1):
-    t = min(i * DT, key_t[-1])
-    out[i, 0] = np.interp(t, key_t, key_xy[:, 0])
-    out[i, 1] = np.interp(t, key_t, key_xy[:, 1])
-    out[i, 2] = normalize_angle(np.interp(t, key_t, key_h))
-  return out
+  key_us = [start_us] + [
+    int(t * 1e6) for t in (np.arange(0.0, 4.0, 0.5) + 0.5 + start_us * 1e-6).tolist()
+  ]
+  return _interp_states(key_us, key_xy, key_h, _sample_times(start_us, key_us[-1]))
 
 
-def reference_states(pdm_closed_poses: np.ndarray) -> np.ndarray:
-  """(41, 11) states of the PDM-Closed trajectory (already 0.1 s poses)."""
-  out = np.zeros((NUM_POSES + 1, 11))
-  out[:, :3] = pdm_closed_poses[: NUM_POSES + 1]
-  return out
+def reference_states(pdm_closed_poses: np.ndarray, start_us: int = 0) -> np.ndarray:
+  """(41, 11) states of the PDM-Closed trajectory (poses every 0.1 s from start_us)."""
+  p = np.asarray(pdm_closed_poses)
+  key_us = [start_us + k * 100000 for k in range(len(p))]
+  return _interp_states(key_us, p[:, :2], p[:, 2], _sample_times(start_us, key_us[-1]))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -290,6 +308,7 @@ class Scene:
 
   def __init__(self, cache):
     self.version = cache.version
+    self.timestamp_us = int(cache.timestamp_us)
     self.ego_state = np.asarray(cache.ego_state, dtype=np.float64)
     self.pdm_closed_poses = np.asarray(cache.pdm_closed_poses)
     self.human_future = np.asarray(cache.human_future)
@@ -691,18 +710,24 @@ def score(
   scene = Scene(cache)
   v = scene.version
   poses = np.asarray(poses, dtype=np.float64).reshape(-1, 8, 3)
-  ref_states = simulate(reference_states(scene.pdm_closed_poses), scene.ego_state)
+  ref_states = simulate(
+    reference_states(scene.pdm_closed_poses, scene.timestamp_us), scene.ego_state
+  )
   ref = proposal_metrics(scene, ref_states, history=True)
   use_filter = v == "v2" and human_filter != "off" and scene.scene_type == 0 and cache.has_human
   human = None
   if use_filter:
     # The human trajectory is simulated and scored on its own (one proposal, no past states).
-    h_states = simulate(proposal_states(scene.ego_state, scene.human_future), scene.ego_state)
+    h_states = simulate(
+      proposal_states(scene.ego_state, scene.human_future, scene.timestamp_us), scene.ego_state
+    )
     human = proposal_metrics(scene, h_states, history=False)
     human["ego_progress"] = normalised_progress([human], v)[0]
   out = []
   for p in range(len(poses)):
-    states = simulate(proposal_states(scene.ego_state, poses[p]), scene.ego_state)
+    states = simulate(
+      proposal_states(scene.ego_state, poses[p], scene.timestamp_us), scene.ego_state
+    )
     m = proposal_metrics(scene, states, history=True)
     m["ego_progress"] = normalised_progress([ref, m], v)[1]
     m["multiplicative_metrics_prod"] = _prod(m, v)

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from shapely.geometry import box
 
-from drivefuture_jax.metrics.pdm import builder, scorer, toy_scene
+from drivefuture_jax.metrics.pdm import builder, scorer, simulation, toy_scene
 from drivefuture_jax.metrics.pdm.builder import MapPolygon
 from tests.metrics import navsim_reference as ref
 
@@ -153,6 +153,24 @@ def test_scene_matches_reference(name, version, human_filter):
   cfg = scorer.ScorerConfig(version=version, human_filter=human_filter)
   ours = scorer.score(c, poses, config=cfg)
   assert_same(ours, ref.score(c, poses, human_filter=human_filter))
+
+
+# A log timestamp as real ones are (seconds since the epoch need about 0.2 us resolution there):
+# NAVSIM then samples the trajectories up to a microsecond off the 0.1 s grid.
+LOG_TIMESTAMP_US = 1_630_054_257_283_573
+
+
+@pytest.mark.parametrize("version", ["v2", "v1"])
+def test_navsim_sample_times_match_reference(version):
+  inputs = toy_scene.straight_road_inputs(
+    **SCENES["behind_and_slow_ahead"], timestamp_us=LOG_TIMESTAMP_US
+  )
+  c = builder.build_metric_cache(inputs, version=version, radius=70.0)
+  poses = proposals(seed=3)
+  times = simulation.navsim_sample_times_us(LOG_TIMESTAMP_US, LOG_TIMESTAMP_US + 4_000_000)
+  assert (times - LOG_TIMESTAMP_US != np.arange(41) * 100_000).any()  # the scene tests offsets
+  cfg = scorer.ScorerConfig(version=version, human_filter="post_fix")
+  assert_same(scorer.score(c, poses, config=cfg), ref.score(c, poses, human_filter="post_fix"))
 
 
 @pytest.mark.parametrize("human_filter", ["post_fix", "pre_fix", "off"])

@@ -1,10 +1,11 @@
 """Array geometry for the PDM scorer: oriented boxes, separating-axis tests, polygon rasters.
 
-No shapely on the scoring path: boxes are (..., 4, 2) corner arrays, map polygons are padded
-vertex arrays with a bit raster that answers point-in-polygon queries exactly. Each raster cell
-stores two bitmasks over the polygons of a group: polygons that contain the whole cell, and
-polygons whose boundary touches the cell. Queries in boundary cells fall back to an exact
-crossing-number test against that polygon's edges, so results do not depend on the resolution.
+No shapely on the scoring path, but for the GEOS centroids of colliding boxes (`box_centroids`):
+boxes are (..., 4, 2) corner arrays, map polygons are padded vertex arrays with a bit raster that
+answers point-in-polygon queries exactly. Each raster cell stores two bitmasks over the polygons
+of a group: polygons that contain the whole cell, and polygons whose boundary touches the cell.
+Queries in boundary cells fall back to an exact crossing-number test against that polygon's
+edges, so results do not depend on the resolution.
 
 Shapes: N polygons, V vertices (padded), H x W raster cells, K = ceil(N / 64) bit words.
 Corner order follows NAVSIM's `BBCoordsIndex`: front-left, rear-left, rear-right, front-right.
@@ -15,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+import shapely
 
 
 def box_corners(x, y, heading, length, width) -> np.ndarray:
@@ -34,6 +36,24 @@ def box_corners(x, y, heading, length, width) -> np.ndarray:
   cx = x[..., None] + lon * c[..., None] - lat * s[..., None]
   cy = y[..., None] + lon * s[..., None] + lat * c[..., None]
   return np.stack([cx, cy], axis=-1)
+
+
+def box_centroids(boxes: np.ndarray) -> np.ndarray:
+  """GEOS centroids of box polygons as nuPlan builds them: (..., 5) boxes -> (..., 2).
+
+  nuPlan's `OrientedBox` corners are the centre moved by lat * (cos, sin)(h + pi/2) +
+  lon * (cos, sin)(h), and NAVSIM takes `polygon.centroid`; both differ from the box centre in
+  the last bits, which decides nuPlan's NaN relative angle for an agent straight ahead
+  (`submetrics._relative_angle`), so the collision and TTC checks use these centroids.
+  """
+  x, y, h, length, width = np.moveaxis(np.asarray(boxes, dtype=np.float64), -1, 0)
+  lon = np.stack([length, -length, -length, length], -1) / 2.0
+  lat = np.stack([width, width, -width, -width], -1) / 2.0
+  hh = h[..., None]
+  cx = x[..., None] + ((lat * np.cos(hh + np.pi / 2.0)) + (lon * np.cos(hh)))
+  cy = y[..., None] + ((lat * np.sin(hh + np.pi / 2.0)) + (lon * np.sin(hh)))
+  polygons = shapely.polygons(np.stack([cx, cy], -1))
+  return shapely.get_coordinates(shapely.centroid(polygons)).reshape(np.shape(x) + (2,))
 
 
 def _box_axes(corners: np.ndarray) -> np.ndarray:

@@ -144,6 +144,38 @@ class Path:
     return shapely.ops.substring(self.linestring, start, end)
 
 
+class PathSet:
+  """Several `Path`s interpolated in one call, each exactly as `Path.interpolate` does.
+
+  The vertex search runs once over all paths: complex keys (path index + 1j * progress) sort
+  lexicographically, so one `searchsorted` finds each distance's segment within its own path.
+  """
+
+  def __init__(self, paths: list[Path]):
+    self.key = np.concatenate([i + 1j * p.progress for i, p in enumerate(paths)])
+    self.progress = np.concatenate([p.progress for p in paths])
+    self.states = np.concatenate([p.states for p in paths])
+    sizes = np.array([len(p.progress) for p in paths])
+    self.start = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+    self.stop = self.start + sizes
+    self.length = np.array([p.length for p in paths])
+
+  def interpolate(self, which: np.ndarray, distances: np.ndarray) -> np.ndarray:
+    """(N, 3) poses of paths `which` (N,) at `distances` (N,)."""
+    d = np.clip(distances, 1e-5, self.length[which])
+    hi = np.clip(
+      np.searchsorted(self.key, which + 1j * d), self.start[which] + 1, self.stop[which] - 1
+    )
+    lo = hi - 1
+    x_lo, x_hi = self.progress[lo], self.progress[hi]
+    y_lo, y_hi = self.states[lo], self.states[hi]
+    slope = (y_hi - y_lo) / (x_hi - x_lo)[:, None]
+    out = slope * (d - x_lo)[:, None] + y_lo
+    out[:, 2] = normalize_angle(out[:, 2])
+    out[np.isnan(out)] = 0.0
+    return out
+
+
 def with_vertex_headings(line: np.ndarray) -> np.ndarray:
   """(C, 2) polyline -> (C, 3) poses heading to the next vertex (the last repeats)."""
   d = np.diff(line, axis=0)
@@ -355,8 +387,8 @@ class PDMClosedGenerator:
       ahead = path.substring(s0, s0 + horizon)
       corridors.append(shapely.buffer(ahead, vehicle.width / 2, cap_style="square"))
     self.corridors = np.array(corridors, dtype=object)
-    # Progress of every object's centroid along each path at every forecast sample (S, N).
-    self.object_progress = [path.project(observation.centroids) for path in self.paths]
+    self.linestrings = np.array([path.linestring for path in self.paths], dtype=object)
+    self.path_set = PathSet(self.paths)
     self._approach = 2 * np.sqrt(config.accel_max * config.decel_max)
     self._unrolled = False
 
@@ -391,53 +423,59 @@ class PDMClosedGenerator:
 
   def _set_poses(self, rows: slice, steps: slice) -> None:
     """Poses of `rows` at `steps` from their progress (poses are only read where needed)."""
-    for i, path in enumerate(self.paths):
-      sel = np.flatnonzero(self.path_of[rows] == i) + (rows.start or 0)
-      if len(sel):
-        self.poses[sel, steps] = path.interpolate(self.progress[sel, steps])
+    progress = self.progress[rows, steps]
+    which = np.broadcast_to(self.path_of[rows, None], progress.shape)
+    poses = self.path_set.interpolate(which.reshape(-1), progress.reshape(-1))
+    self.poses[rows, steps] = poses.reshape(progress.shape + (3,))
 
   def _update_leads(self, rows: slice, t: int) -> None:
+    """Leading objects of step t for `rows` (`PDMGenerator._update_leading_agents`)."""
     obs = self.obs
     k = obs.sample(t)
     path_of = self.path_of[rows]
+    n = len(path_of)
     used = np.unique(path_of)
     hits = obs.trees[k].query(self.corridors[used], predicate="intersects")
-    prev = self.poses[rows, t - 1]
+    keep = ~obs.collided[hits[1]]
+    owner, cand = used[hits[0][keep]], hits[1][keep]
+    # Candidates per path in the occupancy map's query order (ties go to the first), padded.
+    counts = np.bincount(owner, minlength=len(self.paths))
+    width = max(int(counts.max(initial=0)), 1)
+    slot = np.arange(len(owner)) - np.searchsorted(owner, owner)  # position within its path
+    table = np.zeros((len(self.paths), width), dtype=np.int64)
+    valid = np.zeros((len(self.paths), width), dtype=bool)
+    table[owner, slot] = cand
+    valid[owner, slot] = True
     current = self.progress[rows, t - 1]
-    ego_polys = ego_footprints(prev, self.vehicle)
-    lead = np.empty((len(path_of), 3))
-    half_length = self.vehicle.length / 2
-    for i in used:
-      path = self.paths[i]
-      sel = np.flatnonzero(path_of == i)
-      cand = hits[1][used[hits[0]] == i]
-      cand = cand[~obs.collided[cand]]
-      n = len(sel)
-      if len(cand):
-        prog = self.object_progress[i][k, cand]
-        dist = shapely.distance(ego_polys[sel][:, None], obs.polygons[k, cand][None, :])
-        ahead = prog[None, :] > current[sel, None]
-        masked = np.where(ahead, dist, np.inf)
-        nearest = np.argmin(masked, axis=1)  # the first nearest, in the occupancy map's order
-        has = ahead.any(axis=1)
-        gap = masked[np.arange(n), nearest]
-        obj = cand[nearest]
-        relative = normalize_angle(obs.heading[obj] - prev[sel, 2])
-        speed = np.cos(relative) * obs.speed[obj]
-        red = obs.is_red_light[obj]
-      else:
-        has = np.zeros(n, dtype=bool)
-      # One record for the path's proposals, as NAVSIM reuses it: unset fields carry over.
-      r0 = r1 = r2 = 0.0
-      for j in range(n):
-        if has[j]:
-          r0 = current[sel[j]] + gap[j]
-          if not red[j]:
-            r1 = speed[j]
-        else:
-          r0, r2 = path.length, half_length
-        lead[sel[j]] = (r0, r1, r2)
-    self.lead[rows, t] = lead
+    prev = self.poses[rows, t - 1]
+    lengths = np.array([p.length for p in self.paths])
+    if len(cand):
+      progress = shapely.line_locate_point(
+        self.linestrings[:, None], obs.centroids[k][table]
+      )  # (paths, width)
+      objects = table[path_of]  # (n, width)
+      dist = shapely.distance(ego_footprints(prev, self.vehicle)[:, None], obs.polygons[k][objects])
+      ahead = valid[path_of] & (progress[path_of] > current[:, None])
+      masked = np.where(ahead, dist, np.inf)
+      nearest = np.argmin(masked, axis=1)
+      has = ahead.any(axis=1)
+      gap = masked[np.arange(n), nearest]
+      obj = objects[np.arange(n), nearest]
+      speed = np.cos(normalize_angle(obs.heading[obj] - prev[:, 2])) * obs.speed[obj]
+      sets_speed = has & ~obs.is_red_light[obj]
+    else:
+      has = sets_speed = np.zeros(n, dtype=bool)
+      gap = speed = np.zeros(n)
+    # NAVSIM fills one record per path, proposal after proposal: a field a proposal does not set
+    # keeps the previous proposal's value (0 for the first). Forward fill within each path.
+    first = np.searchsorted(path_of, path_of)
+    order = np.arange(n)
+    last_speed = np.maximum.accumulate(np.where(sets_speed, order, -1))
+    last_free = np.maximum.accumulate(np.where(~has, order, -1))
+    lead = self.lead[rows, t]
+    lead[:, 0] = np.where(has, current + gap, lengths[path_of])
+    lead[:, 1] = np.where(last_speed >= first, speed[np.maximum(last_speed, 0)], 0.0)
+    lead[:, 2] = np.where(last_free >= first, self.vehicle.length / 2, 0.0)
 
   def _propagate(self, rows: slice, t: int) -> None:
     """One explicit-Euler IDM step (`BatchIDMPolicy.propagate`)."""

@@ -213,9 +213,7 @@ def idm_arrays(
   else:
     in_inter = np.zeros(len(todo), dtype=bool)
   ego_box = ego_coords(ego_state[None])[0, :4]
-  occupied = np.empty((len(todo) + 1, 4, 2))
-  occupied[0] = ego_box
-  n_occ = 1
+  snaps = []  # (vehicle, snapped box, lane id, progress, speed) in the order of `todo`
   ego_speed = float(np.hypot(ego_state[3], ego_state[4]))
   for col, i in enumerate(todo):
     raw = float(np.hypot(*velocity0[i]))
@@ -239,12 +237,18 @@ def idm_arrays(
       parked[i] = True
       continue
     box = np.array([q[0], q[1], h, boxes0[i, 3], boxes0[i, 4]])
-    corners = geometry.box_corners(*box)
-    if geometry.boxes_intersect(corners[None], occupied[:n_occ]).any():
+    snaps.append((i, box, lane_rows[cand[k]].id, s, v))
+  # A snapped box is kept unless it meets the ego or a box kept before it (vehicles in order):
+  # one pairwise test matrix, then the sequential acceptance.
+  if snaps:
+    corners = geometry.box_corners(*np.stack([b for _, b, _, _, _ in snaps]).T)
+    meets = geometry.boxes_intersect(corners[:, None], corners[None, :])
+    meets_ego = geometry.boxes_intersect(corners, ego_box[None])
+  kept: list[int] = []
+  for a, (i, box, lid, s, v) in enumerate(snaps):
+    if meets_ego[a] or meets[a, kept].any():
       continue
-    occupied[n_occ] = corners
-    n_occ += 1
-    lid = lane_rows[cand[k]].id
+    kept.append(a)
     path = idm_path(lane_paths[lid])
     path_list[i] = path
     mode[i] = MODE_IDM

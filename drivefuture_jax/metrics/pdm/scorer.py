@@ -204,11 +204,14 @@ def _states_for(cache: MetricCache, poses: np.ndarray, human: bool) -> tuple[np.
   """Reference poses (rows, 41, 3) of [proposals, PDM-Closed, human?] in global coordinates."""
   origin = cache.ego_state[:3]
   glob = simulation.local_to_global(poses, origin[None])
-  rows = [simulation.interpolate_poses(glob, np.broadcast_to(origin, (len(poses), 3)))]
-  rows.append(cache.pdm_closed_poses[None, :41])
+  start = cache.timestamp_us
+  rows = [
+    simulation.interpolate_poses(glob, np.broadcast_to(origin, (len(poses), 3)), start_us=start)
+  ]
+  rows.append(simulation.resample_reference(cache.pdm_closed_poses, start)[None])
   if human:
     hg = simulation.local_to_global(cache.human_future[None], origin[None])
-    rows.append(simulation.interpolate_poses(hg, origin[None]))
+    rows.append(simulation.interpolate_poses(hg, origin[None], start_us=start))
   return np.concatenate(rows, axis=0), len(rows) - 1
 
 
@@ -226,7 +229,9 @@ def simulate_poses(cache: MetricCache, poses: np.ndarray) -> np.ndarray:
   pz = pz[None] if pz.ndim == 2 else pz
   origin = cache.ego_state[:3]
   glob = simulation.local_to_global(pz, origin[None])
-  ref = simulation.interpolate_poses(glob, np.broadcast_to(origin, (len(pz), 3)))
+  ref = simulation.interpolate_poses(
+    glob, np.broadcast_to(origin, (len(pz), 3)), start_us=cache.timestamp_us
+  )
   return simulation.simulate(ref, np.broadcast_to(cache.ego_state, (len(pz), 11)))
 
 

@@ -125,8 +125,63 @@ def local_to_global(poses: np.ndarray, origin: np.ndarray) -> np.ndarray:
   return np.stack([x, y, h], axis=-1)
 
 
+def navsim_times_us(start_us: int, offsets_s: np.ndarray) -> np.ndarray:
+  """Microsecond times as NAVSIM computes them: `int((offset + start.time_s) * 1e6)`.
+
+  The start is a float of seconds since the epoch (`TimePoint.time_s`, resolution about 0.2 us),
+  so the times fall up to a microsecond off the exact grid; NAVSIM samples trajectories there.
+
+  Args:
+    start_us: start time in microseconds.
+    offsets_s: (N,) offsets in seconds.
+
+  Returns:
+    (N,) int64 microseconds.
+  """
+  start_s = int(start_us) * 1e-6
+  return ((np.asarray(offsets_s, dtype=np.float64) + start_s) * 1e6).astype(np.int64)
+
+
+def _interp_in_time(node_us: np.ndarray, node_poses: np.ndarray, sample_us: np.ndarray):
+  """nuPlan's `InterpolatedTrajectory`: scipy's linear interp1d over time (headings unwrapped).
+
+  Args:
+    node_us: (N,) node times; node_poses: (..., N, 3); sample_us: (S,) times within the nodes.
+
+  Returns:
+    (..., S, 3) poses.
+  """
+  x = np.asarray(node_us, dtype=np.float64)
+  xs = np.asarray(sample_us, dtype=np.float64)
+  hi = np.clip(np.searchsorted(x, xs), 1, len(x) - 1)
+  lo = hi - 1
+  y = np.concatenate([node_poses[..., :2], np.unwrap(node_poses[..., 2:], axis=-2)], axis=-1)
+  y_lo, y_hi = y[..., lo, :], y[..., hi, :]
+  slope = (y_hi - y_lo) / (x[hi] - x[lo])[:, None]
+  out = slope * (xs - x[lo])[:, None] + y_lo
+  out[..., 2] = principal_value(out[..., 2])
+  return out
+
+
+def navsim_sample_times_us(start_us: int, end_us: int, num_states: int = 41, dt: float = 0.1):
+  """The 0.1 s sample times of `get_trajectory_as_array`, clipped to [start_us, end_us]."""
+  offsets = np.arange(0.0, (num_states - 1) * dt + dt, dt)
+  return np.clip(navsim_times_us(start_us, offsets), start_us, end_us)
+
+
+def resample_reference(poses: np.ndarray, start_us: int, *, dt: float = 0.1, num_states: int = 41):
+  """PDM-Closed's poses (nodes every `dt` from `start_us`) at NAVSIM's sample times: (T, 3)."""
+  node_us = int(start_us) + np.arange(poses.shape[-2], dtype=np.int64) * int(dt * 1e6)
+  return _interp_in_time(node_us, poses, navsim_sample_times_us(start_us, node_us[-1], num_states))
+
+
 def interpolate_poses(
-  poses: np.ndarray, initial_pose: np.ndarray, *, interval: float = 0.5, num_states: int = 41
+  poses: np.ndarray,
+  initial_pose: np.ndarray,
+  *,
+  interval: float = 0.5,
+  num_states: int = 41,
+  start_us: int | None = None,
 ) -> np.ndarray:
   """Samples [initial pose] + poses at 0.1 s steps, as NAVSIM's `InterpolatedTrajectory`.
 
@@ -139,11 +194,20 @@ def interpolate_poses(
     interval: seconds between the given poses.
     num_states: number of 0.1 s samples, starting at t = 0.
 
+    start_us: timestamp of t = 0: sample where NAVSIM does (`navsim_times_us`: the pose times
+      `_get_fixed_timesteps` gives, the 0.1 s times of `get_trajectory_as_array`); None samples
+      the exact grid.
+
   Returns:
     (..., num_states, 3) global poses.
   """
   full = np.concatenate([initial_pose[..., None, :], poses], axis=-2)
   n = full.shape[-2]
+  if start_us is not None:
+    offsets = np.arange(0.0, (n - 1) * interval, interval) + interval
+    node_us = np.concatenate([[int(start_us)], navsim_times_us(start_us, offsets)])
+    sample_us = navsim_sample_times_us(start_us, node_us[-1], num_states)
+    return _interp_in_time(node_us, full, sample_us)
   t = np.arange(num_states) * 0.1 / interval
   t = np.clip(t, 0.0, n - 1)
   lo = np.minimum(np.floor(t + 1e-9).astype(np.int64), n - 2)

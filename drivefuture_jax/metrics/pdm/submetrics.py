@@ -96,13 +96,22 @@ def ego_areas(coords: np.ndarray, states: np.ndarray, cache) -> dict[str, np.nda
 
 
 def _relative_angle(ego_xy: np.ndarray, ego_heading: np.ndarray, agent_xy: np.ndarray):
-  """Angle in [0, pi] between the ego heading and the ego->agent vector (nuPlan idm utils)."""
+  """Angle between the ego heading and the ego->agent vector, as nuPlan computes it.
+
+  nuPlan's `get_agent_relative_angle` normalises the vector first, takes the dot product with
+  the heading and calls arccos without clipping. For an agent straight ahead (or behind),
+  rounding can push the dot product past 1 and the angle is NaN, which its comparisons treat as
+  neither ahead nor behind (an agent right ahead then does not fail TTC). We keep that, in the
+  same order of operations (the 2-vector dot product is a plain sum of the two products).
+
+  Returns:
+    (...) angle in [0, pi], or NaN where nuPlan's is NaN.
+  """
   v = agent_xy - ego_xy
-  norm = np.linalg.norm(v, axis=-1)
-  dot = (np.cos(ego_heading) * v[..., 0] + np.sin(ego_heading) * v[..., 1]) / np.maximum(
-    norm, 1e-12
-  )
-  return np.where(norm > 1e-12, np.arccos(np.clip(dot, -1.0, 1.0)), 0.0)
+  norm = np.sqrt(v[..., 0] * v[..., 0] + v[..., 1] * v[..., 1])
+  with np.errstate(invalid="ignore", divide="ignore"):
+    dot = np.cos(ego_heading) * (v[..., 0] / norm) + np.sin(ego_heading) * (v[..., 1] / norm)
+    return np.arccos(dot)
 
 
 # Margin (m) of the single-precision bounding-circle prefilter, far above its rounding.
@@ -265,7 +274,7 @@ def no_at_fault_collision(states, coords, areas, cache, vehicle=PACIFICA, traffi
   ego_speed = np.hypot(st[:, StateIndex.VELOCITY_X], st[:, StateIndex.VELOCITY_Y])
   is_agent = cache.agent_class[ia] < NUM_AGENT_CLASSES
   track_stopped = ~is_agent | (track_speed <= STOPPED_SPEED_COLLISION)
-  angle = _relative_angle(st[:, :2], st[:, StateIndex.HEADING], box[:, :2])
+  angle = _relative_angle(st[:, :2], st[:, StateIndex.HEADING], geometry.box_centroids(box))
   behind = angle > BEHIND_ANGLE
   front = geometry.segment_intersects_box(ego_box[:, 0], ego_box[:, 3], agent_corners)
   ego_stopped = ego_speed <= STOPPED_SPEED_COLLISION
@@ -346,7 +355,8 @@ def time_to_collision(
   ip, isk, ia = ip[sel], isk[sel], ia[sel]
   i_s = isk // k_
   st = states[ip, i_s]
-  centroid = flat_boxes[ip, isk, ia, :2] if traffic is not None else flat_boxes[isk, ia, :2]
+  box = flat_boxes[ip, isk, ia] if traffic is not None else flat_boxes[isk, ia]
+  centroid = geometry.box_centroids(box)
   angle = _relative_angle(st[:, :2], st[:, 2], centroid)
   risky = (
     areas["multiple_lanes"][ip, i_s]
