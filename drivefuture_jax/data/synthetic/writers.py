@@ -25,6 +25,8 @@ from drivefuture_jax.data.synthetic.world import RED, World
 MAP_VERSION = "nuplan-maps-v1.0"
 LIDAR_FOLDER = "MergedPointCloud"
 ANNOTATION_RADIUS_M = 80.0
+DETECTION_NOISE = np.array([0.02, 0.02, 0.003])
+"""Standard deviation of the logged boxes' x, y (m) and heading (rad) around the true state."""
 TRAFFIC_LIGHT_RADIUS_M = 100.0
 
 
@@ -136,7 +138,7 @@ def annotations_in_ego_frame(state, ego_pose, rng: np.random.Generator) -> dict:
   Args:
     state: a traffic FrameState (global boxes).
     ego_pose: (x, y, yaw) of the ego rear axle.
-    rng: generator for the per-box instance tokens.
+    rng: generator for the detection noise and the per-box instance tokens.
 
   Returns:
     OpenScene `anns` dict.
@@ -149,6 +151,11 @@ def annotations_in_ego_frame(state, ego_pose, rng: np.random.Generator) -> dict:
   local = boxes[keep].copy()
   local[:, :2] = d[keep] @ rot.T
   local[:, 6] = geo.wrap_angle(local[:, 6] - yaw)
+  # Detection noise, as a perception stack's boxes jitter: without it every agent sits exactly
+  # on a lane centre, collinear with the ego to the last bit, a case real logs never show.
+  jitter = rng.normal(size=(len(keep), 3)) * DETECTION_NOISE
+  local[:, :2] += jitter[:, :2]
+  local[:, 6] = geo.wrap_angle(local[:, 6] + jitter[:, 2])
   vel = np.zeros((len(keep), 3))
   vel[:, :2] = state.velocities[keep] @ rot.T
   return {
