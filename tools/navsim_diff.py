@@ -33,27 +33,6 @@ import sys
 import time
 from pathlib import Path
 
-V2_COLUMNS = (
-  "no_at_fault_collisions",
-  "drivable_area_compliance",
-  "driving_direction_compliance",
-  "traffic_light_compliance",
-  "ego_progress",
-  "time_to_collision_within_bound",
-  "lane_keeping",
-  "history_comfort",
-  "two_frame_extended_comfort",
-  "score",
-)
-V1_COLUMNS = (
-  "no_at_fault_collisions",
-  "drivable_area_compliance",
-  "driving_direction_compliance",
-  "ego_progress",
-  "time_to_collision_within_bound",
-  "comfort",
-  "score",
-)
 CONTINUOUS = ("ego_progress", "score", "two_frame_extended_comfort")
 TOLERANCE = 1e-6
 # (name, NAVSIM version, split, human filter, traffic): the comparisons `run` makes.
@@ -349,10 +328,12 @@ def official(args) -> int:
     df = pd.concat(rows, ignore_index=True)
     if args.version != "v1":
       df = _official_final_scores(df, split_file, sampling, two_stage=args.traffic == "reactive")
-    keep = [c for c in ("token", *V2_COLUMNS, *V1_COLUMNS) if c in df.columns]
-    df[list(dict.fromkeys(keep))].to_csv(
-      out / f"official_{args.name}_{set_file.stem}.csv", index=False
-    )
+    # Every scalar result column (sub-scores, EC, score); arrays and bookkeeping are left out.
+    drop = {"ego_simulated_states", "weighted_metrics", "weighted_metrics_array", "valid",
+            "log_name", "frame_type", "start_time", "endpoint_x", "endpoint_y",
+            "start_point_x", "start_point_y", "weight", "multiplicative_metrics_prod"}  # fmt: skip
+    keep = ["token"] + [c for c in df.columns if c not in drop and c != "token"]
+    df[keep].to_csv(out / f"official_{args.name}_{set_file.stem}.csv", index=False)
   (out / f"official_{args.name}_meta.json").write_text(
     json.dumps(
       {
@@ -512,6 +493,7 @@ def _progress_gap(official_npz: Path, ours: dict) -> tuple[int, int, float]:
 def run(args) -> int:
   """Generates worlds, runs both halves, prints the agreement table."""
   from drivefuture_jax.data.synthetic.generator import generate
+  from drivefuture_jax.metrics.pdm.evaluate import COLUMNS
 
   out = Path(args.out).resolve()
   out.mkdir(parents=True, exist_ok=True)
@@ -568,7 +550,7 @@ def run(args) -> int:
       if info["failures"]:
         shown = dict(list(info["failures"].items())[:3])
         print(f"seed {seed} {name}: {len(info['failures'])} official failures, e.g. {shown}")
-      columns = V1_COLUMNS if version == "v1" else V2_COLUMNS
+      columns = COLUMNS[version]
       for set_name, rows in our_rows.items():
         official_csv = work / f"official_{name}_{set_name}.csv"
         if not official_csv.exists():

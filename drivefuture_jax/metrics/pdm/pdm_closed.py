@@ -111,6 +111,7 @@ class Path:
     step = np.linalg.norm(np.diff(poses[:, :2], axis=0), axis=-1)
     self.progress = np.cumsum(np.concatenate([[0.0], step]))
     self.linestring = shapely.linestrings(poses[:, :2])
+    self._as_set = None
 
   @property
   def length(self) -> float:
@@ -122,16 +123,11 @@ class Path:
 
   def interpolate(self, distances: np.ndarray) -> np.ndarray:
     """(..., 3) poses at the distances, clipped to [1e-5, length] (scipy's linear interp1d)."""
-    d = np.clip(np.asarray(distances, dtype=np.float64), 1e-5, self.length)
+    if self._as_set is None:
+      self._as_set = PathSet([self])
+    d = np.asarray(distances, dtype=np.float64)
     flat = d.reshape(-1)
-    hi = np.clip(np.searchsorted(self.progress, flat), 1, len(self.progress) - 1)
-    lo = hi - 1
-    x_lo, x_hi = self.progress[lo], self.progress[hi]
-    y_lo, y_hi = self.states[lo], self.states[hi]
-    slope = (y_hi - y_lo) / (x_hi - x_lo)[:, None]
-    out = slope * (flat - x_lo)[:, None] + y_lo
-    out[:, 2] = normalize_angle(out[:, 2])
-    out[np.isnan(out)] = 0.0
+    out = self._as_set.interpolate(np.zeros(len(flat), dtype=np.int64), flat)
     return out.reshape(d.shape + (3,))
 
   def substring(self, start: float, end: float):
@@ -161,7 +157,11 @@ class PathSet:
     self.length = np.array([p.length for p in paths])
 
   def interpolate(self, which: np.ndarray, distances: np.ndarray) -> np.ndarray:
-    """(N, 3) poses of paths `which` (N,) at `distances` (N,)."""
+    """(N, 3) poses of paths `which` (N,) at `distances` (N,), clipped to [1e-5, length].
+
+    scipy's linear interp1d (`PDMPath.interpolate`): the segment is found with searchsorted
+    (left), y = slope * (d - x_lo) + y_lo; headings are wrapped after, NaN set to 0.
+    """
     d = np.clip(distances, 1e-5, self.length[which])
     hi = np.clip(
       np.searchsorted(self.key, which + 1j * d), self.start[which] + 1, self.stop[which] - 1
