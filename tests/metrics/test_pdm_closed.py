@@ -4,13 +4,22 @@ The agreement with NAVSIM's own code, token by token, is checked on recorded off
 test_navsim_fixtures.py; these tests pin the rules one at a time on hand-built scenes.
 """
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import shapely
 from scipy.interpolate import interp1d
 
-from drivefuture_jax.metrics.pdm import builder, pdm_closed, toy_scene
+from drivefuture_jax.data.maps import get_map
+from drivefuture_jax.data.navsim import NavsimPaths
+from drivefuture_jax.data.splits import resolve_split
+from drivefuture_jax.metrics.pdm import builder, pdm_closed, scene_inputs, toy_scene
 from drivefuture_jax.metrics.pdm.simulation import PACIFICA
+
+from . import navsim_reference as ref
+
+WORLD = Path(__file__).parent / "data" / "navsim_official" / "world_0"
 
 CONFIG = pdm_closed.PDMClosedConfig()
 
@@ -139,3 +148,62 @@ def test_metric_cache_holds_the_extended_trajectory(version):
   cache = builder.build_metric_cache(inputs, version=version, radius=70.0)
   assert cache.pdm_closed_poses.shape == (CONFIG.trajectory_poses + 1, 3)
   assert np.all(np.diff(cache.pdm_closed_poses[:, 0]) >= -1e-9)
+
+
+# ---------------------------------------------------------------------------------------------
+# Against the independent per-proposal reference (tests/metrics/navsim_reference.py)
+
+
+def _toy_scenes():
+  yield toy_scene.straight_road_inputs()
+  yield toy_scene.straight_road_inputs(speed=6.0, red_light_x=(30.0, 35.0))
+  yield toy_scene.straight_road_inputs(
+    agents=[
+      dict(x=25.0, y=0.0, vx=3.0, track_id="lead"),
+      dict(x=12.0, y=-1.2, vx=0.0, track_id="cone", name="traffic_cone", length=0.5, width=0.5),
+      dict(x=40.0, y=3.5, heading=np.pi, vx=-8.0, track_id="oncoming"),
+      dict(x=18.0, y=1.0, vx=-1.0, vy=0.5, track_id="backwards"),
+    ],
+    red_light_x=(70.0, 75.0),
+    lane_speed_limit=12.0,
+  )
+  yield toy_scene.straight_road_inputs(
+    speed=3.0, agents=[dict(x=3.0, y=0.2, track_id="overlapping"), dict(x=9.0, y=0.0, track_id="b")]
+  )
+
+
+@pytest.mark.parametrize("version", ["v2", "v1"])
+def test_builder_pdm_closed_equals_reference_on_toy_scenes(version):
+  for inputs in _toy_scenes():
+    cache = builder.build_metric_cache(inputs, version=version, radius=70.0)
+    expect = ref.pdm_closed_trajectory(inputs, cache)
+    np.testing.assert_allclose(cache.pdm_closed_poses, expect, atol=1e-9, rtol=0)
+
+
+def test_builder_pdm_closed_equals_reference_on_the_synthetic_world():
+  paths = NavsimPaths(openscene_data_root=WORLD / "openscene", nuplan_maps_root=WORLD / "maps")
+  split = resolve_split(WORLD / "openscene" / "splits" / "synthetic_hard_two_stage.yaml", paths)
+  loader = split.scene_loader(paths, sensors=False)
+  tokens = loader.tokens[::3]
+  assert any(loader.get_scene(t).is_synthetic for t in tokens)
+  for token in tokens:
+    scene = loader.get_scene(token)
+    inputs = scene_inputs.scene_inputs(
+      scene, get_map(scene.metadata.map_name, paths.nuplan_maps_root)
+    )
+    cache = builder.build_metric_cache(inputs, version="v2")
+    expect = ref.pdm_closed_trajectory(inputs, cache)
+    np.testing.assert_allclose(cache.pdm_closed_poses, expect, atol=1e-9, rtol=0, err_msg=token)
+
+
+def test_path_set_interpolates_each_path_as_its_own_path():
+  rng = np.random.default_rng(1)
+  paths = []
+  for _ in range(3):
+    xy = np.cumsum(rng.uniform(0.2, 2.0, (int(rng.integers(2, 40)), 2)), axis=0)
+    paths.append(pdm_closed.Path(pdm_closed.with_vertex_headings(xy)))
+  which = rng.integers(0, 3, 500)
+  d = rng.uniform(-2, 90, 500)
+  got = pdm_closed.PathSet(paths).interpolate(which, d)
+  for i, path in enumerate(paths):
+    np.testing.assert_array_equal(got[which == i], path.interpolate(d[which == i]))
