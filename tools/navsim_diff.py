@@ -248,6 +248,7 @@ def official(args) -> int:
     synthetic = loader.synthetic_scenes if scene_filter.include_synthetic_scenes else {}
 
   caches, failures, pdm_closed = {}, {}, {}
+  built = 0
   # Configurations of one version and split share the caches (index: token -> cache file).
   index_file = cache_dir / "index.json"
   index = json.loads(index_file.read_text()) if index_file.exists() else {}
@@ -279,6 +280,7 @@ def official(args) -> int:
         mc = pickle.load(f)
       caches[token] = mc
       index[token] = str(entry.file_name)
+      built += 1
       pdm_closed[token] = get_trajectory_as_array(mc.trajectory, sampling, mc.ego_state.time_point)[
         :, :3
       ]
@@ -339,7 +341,8 @@ def official(args) -> int:
       {
         "tokens": len(caches),
         "failures": failures,
-        "cache_s_per_token": cache_s / max(len(caches), 1),
+        # NaN when the caches came from an earlier configuration of the same version and split.
+        "cache_s_per_token": cache_s / built if built else float("nan"),
         "score_s_per_trajectory": score_s / max(scored, 1),
       },
       indent=1,
@@ -603,12 +606,17 @@ def report(totals, gaps, timings) -> str:
   ]
   for name, rows in timings.items():
     if rows:
-      nav_c, nav_s, our_c, our_s = (sum(r[i] for r in rows) / len(rows) for i in range(4))
+      nav_c, nav_s, our_c, our_s = (_mean([r[i] for r in rows]) for i in range(4))
       lines.append(
         f"| {name} | {len(rows)} | {1e3 * nav_c:.0f} / {1e3 * our_c:.1f} "
         f"({nav_c / our_c:.0f}x) | {1e3 * nav_s:.0f} / {1e3 * our_s:.2f} ({nav_s / our_s:.0f}x) |"
       )
   return "\n".join(lines)
+
+
+def _mean(values) -> float:
+  finite = [v for v in values if math.isfinite(v)]
+  return sum(finite) / len(finite) if finite else math.nan
 
 
 def _keep_fixture(
