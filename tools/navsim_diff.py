@@ -19,6 +19,9 @@ repositories (autonomousvision/navsim with motional/nuplan-devkit) and point the
 CSVs into DIR: tests/metrics/test_navsim_fixtures.py holds our scorer to them without NAVSIM.
 
 Equal means: every sub-score equal (within 1e-6 for EP, scores and EC), NaN equal to NaN.
+
+Imports sit inside the functions on purpose: each half runs in an environment that lacks the
+other half's packages (NAVSIM pins numpy 1.x; ours needs jax).
 """
 
 from __future__ import annotations
