@@ -159,12 +159,13 @@ _SCALARS = ("token", "log_name", "version", "scene_type", "timestamp_us")
 _RASTERS = ("lanes", "drivable")
 _RASTER_FIELDS = ("edges", "bbox", "origin", "resolution", "interior", "boundary")
 
-CACHE_FORMAT = 2
+CACHE_FORMAT = 3
 """Version of what a cache holds; caches of another format are rebuilt (`cache_format`).
 
 1: caches without a format stamp. 2: NAVSIM's observation rules (tracks interpolated across
 gaps, single sightings repeated for every class, v1 keeps agents overlapping the ego at t = 0),
 PDM-Closed scored against its own observation, reactive paths as nuPlan builds them.
+3: PDM-Closed as NAVSIM's `PDMGenerator` builds it, 51 poses (5 s), NAVSIM's LQR fit.
 """
 
 
