@@ -299,17 +299,20 @@ def open_feature_cache(config, split: str, *, paths=None, progress: bool = True)
   from drivefuture_jax.data.cache import CacheError, FeatureCache, build_cache, default_cache_dir
   from drivefuture_jax.data.features import FeatureSettings
   from drivefuture_jax.data.navsim import NavsimPaths
+  from drivefuture_jax.data.splits import Split, resolve_split
 
   paths = NavsimPaths.from_env() if paths is None else paths
   settings = FeatureSettings.from_config(config)
   cache_dir = config.data.get("cache_dir") or default_cache_dir(settings, paths)
+  # The cache's manifest names builds by the resolved split's name (a YAML path's stem).
+  split = split if isinstance(split, Split) else resolve_split(split, paths)
   try:
-    return FeatureCache(cache_dir, split=split, settings=settings)
+    return FeatureCache(cache_dir, split=split.name, settings=settings)
   except CacheError:
     pass
   if jax.process_index() == 0:
     print(
-      f"feature cache of split {split!r} not found in {cache_dir}: building it now "
+      f"feature cache of split {split.name!r} not found in {cache_dir}: building it now "
       f"({config.data.cache_workers} workers)",
       flush=True,
     )
@@ -321,7 +324,7 @@ def open_feature_cache(config, split: str, *, paths=None, progress: bool = True)
     from jax.experimental import multihost_utils
 
     multihost_utils.sync_global_devices("feature cache built")
-  return FeatureCache(cache_dir, split=split, settings=settings)
+  return FeatureCache(cache_dir, split=split.name, settings=settings)
 
 
 class _CacheTrainData:

@@ -108,6 +108,19 @@ def test_evaluate_writes_every_output(runs):
   assert len(list((out / "plots").glob("*.png"))) == 2
 
 
+def test_evaluate_a_trained_run_on_a_split_given_as_a_yaml_path(runs, tmp_path):
+  # The feature cache names builds by the split's resolved name (the file's stem): a split given
+  # as a path must find the build it has just made.
+  split = tmp_path / "hand_written.yaml"
+  split.write_text("data_split: synthetic_test\nnum_history_frames: 4\nnum_future_frames: 8\n")
+  out = tmp_path / "out"
+  args = ["--split", str(split), "--workdir", str(runs["full"]), "--output", str(out)]
+  res = _evaluate(runs, *args, "--num-plots", "0", "--workers", "1")
+  assert res.returncode == 0, res.stderr[-3000:]
+  summary = json.loads((out / "summary.json").read_text())
+  assert summary["tokens"] > 0 and summary["valid"] == summary["tokens"]
+
+
 @pytest.mark.parametrize(
   "args, message",
   [
