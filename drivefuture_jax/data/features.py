@@ -44,6 +44,7 @@ from PIL import Image, ImageDraw, UnidentifiedImageError
 
 from drivefuture_jax.data.navsim import Annotations, SensorFileError
 from drivefuture_jax.data.scenes import Scene
+from drivefuture_jax.geometry import box_corners, global_to_local_points
 
 FEATURE_VERSION = 1
 """Bumped whenever the way features are computed changes; part of the settings hash."""
@@ -408,22 +409,6 @@ def trajectory_target(scene: Scene, num_poses: int) -> tuple[np.ndarray, bool]:
 # BEV semantic labels
 
 
-def global_to_ego(xy: np.ndarray, ego_pose: np.ndarray) -> np.ndarray:
-  """(N, 2) global points -> (N, 2) points in the frame of `ego_pose` (x, y, yaw)."""
-  c, s = np.cos(ego_pose[2]), np.sin(ego_pose[2])
-  d = np.asarray(xy, dtype=np.float64) - ego_pose[None, :2]
-  return np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]], axis=-1)
-
-
-def box_corners(boxes: np.ndarray) -> np.ndarray:
-  """(N, 4, 2) corners of (N, >=7) boxes [x, y, z, length, width, height, yaw], in order."""
-  x, y, length, width, yaw = boxes[:, 0], boxes[:, 1], boxes[:, 3], boxes[:, 4], boxes[:, 6]
-  dx = np.array([0.5, -0.5, -0.5, 0.5])[None] * length[:, None]
-  dy = np.array([0.5, 0.5, -0.5, -0.5])[None] * width[:, None]
-  c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
-  return np.stack([x[:, None] + c * dx - s * dy, y[:, None] + s * dx + c * dy], axis=-1)
-
-
 class BevCanvas:
   """A BEV label map being painted; metric ego-frame geometry in, class indices out.
 
@@ -519,7 +504,7 @@ def bev_semantic_map(
     for layer in layer_names:
       for geometry in _map_layer_geometries(nuplan_map, layer, point, radius):
         for ring in _exteriors(geometry):
-          canvas.fill(global_to_ego(ring, ego_pose), label)
+          canvas.fill(global_to_local_points(ring, ego_pose), label)
   baselines = nuplan_map.layer("baseline_paths")
   rows = _baseline_rows(nuplan_map)
   for layer in CENTERLINE_LAYERS:
@@ -527,13 +512,14 @@ def bev_semantic_map(
       row = rows.get(str(object_id))
       if row is not None:
         line = shapely.get_coordinates(baselines.geometries[row])[:, :2]
-        canvas.line(global_to_ego(line, ego_pose), BEV_CENTERLINE, CENTERLINE_WIDTH_PX)
+        canvas.line(global_to_local_points(line, ego_pose), BEV_CENTERLINE, CENTERLINE_WIDTH_PX)
   for names, label in (
     (STATIC_OBJECT_NAMES, BEV_STATIC_OBJECT),
     (VEHICLE_NAMES, BEV_VEHICLE),
     (PEDESTRIAN_NAMES, BEV_PEDESTRIAN),
   ):
-    for corners in box_corners(_boxes_of(annotations, names)):
+    b = _boxes_of(annotations, names)  # (N, 7) x, y, z, length, width, height, yaw
+    for corners in box_corners(b[:, 0], b[:, 1], b[:, 6], b[:, 3], b[:, 4]):
       canvas.fill(corners, label)
   return canvas.labels()
 

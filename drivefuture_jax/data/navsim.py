@@ -1,4 +1,4 @@
-"""NAVSIM / OpenScene on-disk formats: errors, data roots, log pickles, sensor files, SE(2) maths.
+"""NAVSIM / OpenScene on-disk formats: errors, data roots, log pickles, sensor files, yaw.
 
 A log pickle `navsim_logs/<split>/<log_name>.pkl` is a list of frame dicts at 2 Hz (one per
 keyframe). `parse_frame` turns one dict into a frozen `LogFrame` of numpy arrays holding every key
@@ -409,7 +409,7 @@ def load_pickle(path: str | os.PathLike, *, what: str = "log") -> Any:
 
 
 # ---------------------------------------------------------------------------------------------
-# SE(2) and quaternions
+# Quaternions (SE(2) frame changes are in drivefuture_jax.geometry)
 
 
 def quaternion_yaw(quaternion: Any) -> np.ndarray:
@@ -426,41 +426,6 @@ def quaternion_yaw(quaternion: Any) -> np.ndarray:
   q = q / np.where(norm > 0, norm, 1.0)
   w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
   return np.arctan2(2.0 * (w * z - x * y), 1.0 - 2.0 * (y * y + z * z))
-
-
-def normalize_angle(angle: Any) -> np.ndarray:
-  """Wraps angles to [-pi, pi] (nuPlan's `normalize_angle`)."""
-  angle = np.asarray(angle, dtype=np.float64)
-  return np.arctan2(np.sin(angle), np.cos(angle))
-
-
-def absolute_to_relative_poses(origin: Any, poses: Any) -> np.ndarray:
-  """Expresses global SE(2) poses in the frame of `origin` (NAVSIM's relative SE2 conversion).
-
-  Args:
-    origin: (3,) pose (x, y, yaw) of the new frame.
-    poses: (P, 3) global poses (x, y, yaw).
-
-  Returns:
-    (P, 3) float64 poses relative to `origin`, heading wrapped to [-pi, pi].
-  """
-  origin = np.asarray(origin, dtype=np.float64)
-  poses = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
-  cos, sin = np.cos(origin[2]), np.sin(origin[2])
-  dx, dy = poses[:, 0] - origin[0], poses[:, 1] - origin[1]
-  x = cos * dx + sin * dy
-  y = -sin * dx + cos * dy
-  return np.stack([x, y, normalize_angle(poses[:, 2] - origin[2])], axis=-1)
-
-
-def relative_to_absolute_poses(origin: Any, poses: Any) -> np.ndarray:
-  """Inverse of `absolute_to_relative_poses`: local (P, 3) poses -> global (P, 3) poses."""
-  origin = np.asarray(origin, dtype=np.float64)
-  poses = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
-  cos, sin = np.cos(origin[2]), np.sin(origin[2])
-  x = origin[0] + cos * poses[:, 0] - sin * poses[:, 1]
-  y = origin[1] + sin * poses[:, 0] + cos * poses[:, 1]
-  return np.stack([x, y, normalize_angle(poses[:, 2] + origin[2])], axis=-1)
 
 
 # ---------------------------------------------------------------------------------------------

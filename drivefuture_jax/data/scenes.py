@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from drivefuture_jax import geometry
 from drivefuture_jax.data.navsim import (
   SYNTHETIC_TOKEN_LENGTH,
   CameraInfo,
@@ -31,7 +32,6 @@ from drivefuture_jax.data.navsim import (
   SceneTokenError,
   SensorFileError,
   TrafficLights,
-  absolute_to_relative_poses,
   load_camera_image,
   load_lidar_pcd,
   load_log_dicts,
@@ -388,13 +388,13 @@ class Scene:
         f"scene {self.token} has {len(self.frames) - h} future frames, {num_poses} asked for"
       )
     poses = self.global_poses()
-    return absolute_to_relative_poses(poses[h - 1], poses[h : h + num_poses])
+    return geometry.global_to_local(poses[h : h + num_poses], poses[h - 1])
 
   def history_trajectory(self) -> np.ndarray:
     """(H, 3) float64 history poses relative to the current frame (`get_history_trajectory`)."""
     h = self.metadata.num_history_frames
     poses = self.global_poses()
-    return absolute_to_relative_poses(poses[h - 1], poses[:h])
+    return geometry.global_to_local(poses[:h], poses[h - 1])
 
   def agent_input(self) -> AgentInput:
     """The planner's input: history frames with poses relative to the current frame."""

@@ -31,11 +31,8 @@ from matplotlib.lines import Line2D
 from matplotlib.patches import Patch, PathPatch
 from matplotlib.path import Path as MplPath
 
-from drivefuture_jax.data.features import (
-  FRONT_CAMERAS,
-  NUM_BEV_CLASSES,
-  global_to_ego,
-)
+from drivefuture_jax import geometry
+from drivefuture_jax.data.features import FRONT_CAMERAS, NUM_BEV_CLASSES
 from drivefuture_jax.diffusion.guidance import PFGSchedule, progress
 from drivefuture_jax.metrics.pdm.simulation import PACIFICA
 
@@ -192,25 +189,16 @@ def _yx(xy: np.ndarray) -> np.ndarray:
   return np.asarray(xy)[..., ::-1]
 
 
-def box_polygon(x, y, heading, length, width) -> np.ndarray:
-  """(4, 2) corners (ego frame) of a box centred at (x, y) with `heading`."""
-  c, s = np.cos(heading), np.sin(heading)
-  dx = np.array([0.5, 0.5, -0.5, -0.5]) * length
-  dy = np.array([0.5, -0.5, -0.5, 0.5]) * width
-  return np.stack([x + c * dx - s * dy, y + s * dx + c * dy], axis=-1)
-
-
 def _draw_boxes(ax: Axes, boxes: np.ndarray, colors: Sequence[Any], gid: str, zorder: float):
   """Oriented boxes (N, 5) (x, y, heading, length, width) with a nose tick showing the heading."""
   if len(boxes) == 0:
     return
-  patches, noses = [], []
-  for x, y, h, length, width in np.asarray(boxes, np.float64):
-    corners = box_polygon(x, y, h, length, width)
-    ring = np.concatenate([corners, corners[:1]])  # closed paths end on a repeat
-    patches.append(PathPatch(MplPath(_yx(ring), closed=True)))
-    front = np.array([x, y]) + 0.5 * length * np.array([np.cos(h), np.sin(h)])
-    noses.append(_yx(np.stack([np.array([x, y]), front])))
+  boxes = np.asarray(boxes, np.float64)
+  corners = geometry.box_corners(*boxes.T)  # (N, 4, 2)
+  rings = np.concatenate([corners, corners[:, :1]], axis=1)  # closed paths end on a repeat
+  patches = [PathPatch(MplPath(_yx(ring), closed=True)) for ring in rings]
+  front = geometry.along_heading(boxes[:, :3], boxes[:, 3] / 2.0)  # (N, 2)
+  noses = _yx(np.stack([boxes[:, :2], front], axis=1))  # (N, 2, 2) centre -> front
   collection = PatchCollection(
     patches, facecolors=colors, edgecolors="black", linewidths=0.6, alpha=0.85, zorder=zorder
   )
@@ -324,15 +312,20 @@ def _legend(ax: Axes, extra: Sequence[Any] = ()) -> None:
 # BEV of a scene with its map
 
 
-def _rings_ego(geometry: Any, ego_pose: np.ndarray) -> tuple[list[np.ndarray], list[np.ndarray]]:
+def _to_ego(shape: Any, ego_pose: np.ndarray) -> np.ndarray:
+  """(K, 2) ego-frame points of a shapely ring or line in global coordinates."""
+  return geometry.global_to_local_points(shapely.get_coordinates(shape)[:, :2], ego_pose)
+
+
+def _rings_ego(shape: Any, ego_pose: np.ndarray) -> tuple[list[np.ndarray], list[np.ndarray]]:
   """Polygon rings (exteriors then holes, per polygon as one path) and lines, in the ego frame."""
   polygons, lines = [], []
-  for part in shapely.get_parts(geometry):
+  for part in shapely.get_parts(shape):
     if part.geom_type == "Polygon":
       rings = [part.exterior, *part.interiors]
-      polygons.append([global_to_ego(shapely.get_coordinates(r)[:, :2], ego_pose) for r in rings])
+      polygons.append([_to_ego(r, ego_pose) for r in rings])
     elif part.geom_type in ("LineString", "LinearRing"):
-      lines.append(global_to_ego(shapely.get_coordinates(part)[:, :2], ego_pose))
+      lines.append(_to_ego(part, ego_pose))
   return polygons, lines
 
 

@@ -47,7 +47,7 @@ def _relative_by_matrices(origin, poses):
   return np.array(out)
 
 
-# --- quaternions and SE(2) ---------------------------------------------------------------------
+# --- quaternions -------------------------------------------------------------------------------
 
 
 def test_quaternion_yaw_pure_rotations_and_pyquaternion_convention():
@@ -59,17 +59,6 @@ def test_quaternion_yaw_pure_rotations_and_pyquaternion_convention():
   np.testing.assert_allclose(navsim.quaternion_yaw([2.0, 0.2, 0.4, 0.6]), np.arctan2(2.24, 3.52))
   batch = navsim.quaternion_yaw(np.array([[1.0, 0, 0, 0], [0, 0, 0, 1.0]]))
   np.testing.assert_allclose(batch, [0.0, np.pi])
-
-
-def test_relative_poses_match_homogeneous_matrices_and_invert():
-  rng = np.random.default_rng(0)
-  origin = np.array([3.0, -2.0, 2.8])
-  poses = np.column_stack([rng.normal(size=(6, 2)) * 20, rng.uniform(-np.pi, np.pi, 6)])
-  rel = navsim.absolute_to_relative_poses(origin, poses)
-  np.testing.assert_allclose(rel, _relative_by_matrices(origin, poses), atol=1e-9)
-  back = navsim.relative_to_absolute_poses(origin, rel)
-  np.testing.assert_allclose(back[:, :2], poses[:, :2], atol=1e-9)
-  np.testing.assert_allclose(np.cos(back[:, 2] - poses[:, 2]), 1.0, atol=1e-12)
 
 
 # --- paths --------------------------------------------------------------------------------------

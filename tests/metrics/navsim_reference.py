@@ -4,7 +4,8 @@ It follows the structure of NAVSIM's own code (`PDMSimulator`, `BatchLQRTracker`
 `BatchKinematicBicycleModel`, `PDMScorer`, `pdm_comfort_metrics`, `pdm_score`): Python loops over
 proposals and time steps, shapely polygons, STRtree queries with the same predicates. It reads
 only the metric cache's arrays and turns them into shapely geometry itself, so it shares no code
-with `drivefuture_jax.metrics.pdm` beyond the cache's data layout.
+with `drivefuture_jax.metrics.pdm` beyond the cache's data layout. Its angle wrapping, frame
+changes and box corners are written out too, deliberately independent of `drivefuture_jax.geometry`.
 
 Versions: "v1" is NAVSIM v1.1 (PDMS), "v2" the current EPDMS scorer. Shapes: P proposals, 8 poses
 at 0.5 s, 41 simulated states at 0.1 s with 11 channels (x, y, heading, vx, vy, ax, ay, steering
@@ -70,6 +71,7 @@ RED_LIGHT = "red_light"
 DRIVABLE_LAYERS = ("roadblock", "intersection", "drivable_area", "carpark")
 
 
+# Deliberately independent of drivefuture_jax.geometry (see the module docstring).
 def normalize_angle(a):
   return np.arctan2(np.sin(a), np.cos(a))
 

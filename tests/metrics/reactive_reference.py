@@ -28,6 +28,17 @@ _EPS = 1e-9
 C = ReactiveConfig()
 
 
+# Angle wrapping and box corners are written out here, deliberately independent of
+# drivefuture_jax.geometry, so that a change there cannot move the reference along with it.
+def _box_corners(x, y, heading, length, width):
+  """(..., 4, 2) corners front-left, rear-left, rear-right, front-right of broadcastable boxes."""
+  x, y, heading, length, width = np.broadcast_arrays(x, y, heading, length, width)
+  c, s = np.cos(heading)[..., None], np.sin(heading)[..., None]
+  lon = np.stack([length, -length, -length, length], -1) / 2.0
+  lat = np.stack([width, width, -width, -width], -1) / 2.0
+  return np.stack([x[..., None] + lon * c - lat * s, y[..., None] + lon * s + lat * c], -1)
+
+
 def idm_only_cache(token, boxes, paths, progress, speed):
   """A cache-like namespace of IDM vehicles only (no map, no logged agents to replay).
 
@@ -86,7 +97,7 @@ def shapely_reference(cache, ego_states):
     )
 
   def box(x, y, h, ln, wd):
-    return Polygon(geometry.box_corners(x, y, h, ln, wd))
+    return Polygon(_box_corners(x, y, h, ln, wd))
 
   def line(i, a, b):
     a, b = min(max(a, 0.0), cum[i][-1]), min(max(b, 0.0), cum[i][-1])
@@ -146,7 +157,8 @@ def _pose_at(paths, cum, s):
   w = np.clip((s - c0) / seg, 0.0, 1.0)
   p0, p1 = paths[ai, idx], paths[ai, idx + 1]
   xy = p0[..., :2] + w[..., None] * (p1[..., :2] - p0[..., :2])
-  # InterpolatedPath interpolates the unwrapped heading, i.e. the short way between vertices.
+  # InterpolatedPath interpolates the unwrapped heading, i.e. the short way between vertices
+  # (nuPlan's principal_value, written out: see _box_corners).
   dh = (p1[..., 2] - p0[..., 2] + np.pi) % (2 * np.pi) - np.pi
   return np.concatenate([xy, (p0[..., 2] + w * dh)[..., None]], -1)
 
@@ -440,8 +452,8 @@ def sequential_numpy(cache, ego_states: np.ndarray, config: ReactiveConfig = C):
     valid[:, step][:, idm] = active
     if len(parked):
       # Standing vehicles are added where they do not touch a simulated vehicle.
-      pc = geometry.box_corners(*np.moveaxis(box0[parked], -1, 0))  # (Q, 4, 2)
-      ac = geometry.box_corners(*np.moveaxis(cur, -1, 0))  # (R, N, 4, 2)
+      pc = _box_corners(*np.moveaxis(box0[parked], -1, 0))  # (Q, 4, 2)
+      ac = _box_corners(*np.moveaxis(cur, -1, 0))  # (R, N, 4, 2)
       hit = geometry.boxes_intersect(pc[None, :, None], ac[:, None]) & active[:, None]
       show = ~hit.any(-1)
       boxes[:, step][:, parked] = np.where(show[..., None], box0[parked], boxes[:, step][:, parked])

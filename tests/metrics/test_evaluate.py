@@ -122,9 +122,10 @@ def test_metric_cache_reused_and_route_centerline(world, test_split):
   assert cache.version == "v2" and cache.num_steps == 41
   assert report.files[token] == caching.cache_file(report.root, cache.log_name, token)
   # The centerline passes under the ego and along the logged future.
-  from drivefuture_jax.metrics.pdm import geometry, simulation
+  from drivefuture_jax.geometry import local_to_global
+  from drivefuture_jax.metrics.pdm import geometry
 
-  fut = simulation.local_to_global(cache.human_future, cache.ego_state[:3])
+  fut = local_to_global(cache.human_future, cache.ego_state[:3])
   _, dist = geometry.polyline_project(
     cache.centerline, np.vstack([cache.ego_state[None, :2], fut[:, :2]])
   )

@@ -11,6 +11,7 @@ random proposals must be identical when the references are swapped in.
 import numpy as np
 import pytest
 
+from drivefuture_jax.geometry import box_corners, local_to_global, normalize_angle, principal_value
 from drivefuture_jax.metrics.pdm import (
   builder,
   geometry,
@@ -20,7 +21,7 @@ from drivefuture_jax.metrics.pdm import (
   toy_scene,
 )
 from drivefuture_jax.metrics.pdm.metric_cache import INTERSECTION_KIND, NUM_AGENT_CLASSES
-from drivefuture_jax.metrics.pdm.simulation import PACIFICA, normalize_angle
+from drivefuture_jax.metrics.pdm.simulation import PACIFICA
 
 # ---------------------------------------------------------------------------------------------
 # Reference implementations
@@ -137,7 +138,7 @@ def ref_simulate(reference, initial_state):
     nxt[:, 0] = cur[:, 0] + speed * np.cos(cur[:, 2]) * dt
     nxt[:, 1] = cur[:, 1] + speed * np.sin(cur[:, 2]) * dt
     yaw_rate = speed * np.tan(steer) / vehicle.wheel_base
-    nxt[:, 2] = simulation.principal_value(cur[:, 2] + yaw_rate * dt)
+    nxt[:, 2] = principal_value(cur[:, 2] + yaw_rate * dt)
     nxt[:, 3] = speed + new_accel * dt
     nxt[:, 7] = np.clip(steer + new_steer_rate * dt, -np.pi / 3, np.pi / 3)
     nxt[:, 9] = nxt[:, 3] * np.tan(nxt[:, 7]) / vehicle.wheel_base
@@ -191,7 +192,7 @@ def ref_no_at_fault_collision(states, coords, areas, cache):
   nc = np.ones(p)
   if boxes.shape[1] == 0:
     return nc
-  agent_corners = geometry.box_corners(*np.moveaxis(boxes, -1, 0))
+  agent_corners = box_corners(*np.moveaxis(boxes, -1, 0))
   agent_r = 0.5 * np.hypot(boxes[..., 3], boxes[..., 4])
   ego_r = 0.5 * np.hypot(PACIFICA.length, PACIFICA.width)
   ip, it, ia = _ref_candidates(coords[:, :, 4], ego_r, boxes[..., :2], agent_r, valid)
@@ -248,7 +249,7 @@ def ref_time_to_collision(states, coords, areas, cache, *, num_eval_steps):
     np.repeat(speed >= 5e-3, k_, axis=1),
   )
   i_s, i_k = np.divmod(isk, k_)
-  agent_corners = geometry.box_corners(*np.moveaxis(boxes[i_s, i_k, ia], -1, 0))
+  agent_corners = box_corners(*np.moveaxis(boxes[i_s, i_k, ia], -1, 0))
   hit = geometry.boxes_intersect(proj[ip, i_s, i_k], agent_corners)
   ip, i_s, i_k, ia, isk = ip[hit], i_s[hit], i_k[hit], ia[hit], isk[hit]
   if len(ip) == 0:
@@ -285,7 +286,7 @@ def _random_references(rng, b, *, stopped=0):
   poses = np.stack([speed[:, None] * t, lat[:, None] * np.minimum(t, 1.0), head], -1)
   poses[:stopped] = rng.normal(size=(stopped, 8, 3)) * 0.01
   state[:stopped, 3] = rng.uniform(0, 0.3, stopped)
-  glob = simulation.local_to_global(poses, state[:, :3])
+  glob = local_to_global(poses, state[:, None, :3])
   return simulation.interpolate_poses(glob, state[:, :3]), state
 
 
@@ -380,7 +381,7 @@ def test_oriented_boxes_intersect_matches_corner_test():
   b = rng.uniform([-3, -3, -4, 0.0, 0.0], [3, 3, 4, 6, 3], size=(n, 5))
   b[:500, 3] = 0.0
   b[500:1000, 4] = 0.0
-  expect = geometry.boxes_intersect(geometry.box_corners(*a.T), geometry.box_corners(*b.T))
+  expect = geometry.boxes_intersect(box_corners(*a.T), box_corners(*b.T))
   got = geometry.oriented_boxes_intersect(
     b[:, 0] - a[:, 0],
     b[:, 1] - a[:, 1],

@@ -51,6 +51,19 @@ def test_gaps_are_interpolated_and_float_boundaries_follow_navsim():
   np.testing.assert_allclose(step, (2 * np.pi - 6.2) / 5, atol=1e-12)
 
 
+def test_interpolation_of_all_tracks_at_once_is_numpys_bit_for_bit():
+  # NAVSIM interpolates each track with numpy; ours interpolates a sighting pattern at once.
+  rng = np.random.default_rng(1)
+  for _ in range(100):
+    xp = np.sort(rng.choice(np.arange(0, 5, 0.5), rng.integers(2, 8), replace=False))
+    x = np.concatenate([np.arange(0, 5, 0.1), xp, [-1.0, 9.0]])
+    fp = rng.normal(size=(len(xp), 4, 3)) * rng.choice([1e-3, 1.0, 1e5])
+    got = builder.interp_columns(x, xp, fp)
+    for a in range(4):
+      for c in range(3):
+        np.testing.assert_array_equal(got[:, a, c], np.interp(x, xp, fp[:, a, c]))
+
+
 @pytest.mark.parametrize("name", ["vehicle", "traffic_cone"])
 def test_a_track_seen_once_is_repeated_at_every_step(name):
   # Seen only at 2.0 s, with a logged speed: NAVSIM repeats that object from t = 0 on.

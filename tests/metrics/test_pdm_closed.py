@@ -14,6 +14,7 @@ from scipy.interpolate import interp1d
 from drivefuture_jax.data.maps import get_map
 from drivefuture_jax.data.navsim import NavsimPaths
 from drivefuture_jax.data.splits import resolve_split
+from drivefuture_jax.geometry import with_vertex_headings
 from drivefuture_jax.metrics.pdm import builder, pdm_closed, scene_inputs, toy_scene
 from drivefuture_jax.metrics.pdm.simulation import PACIFICA
 
@@ -47,7 +48,7 @@ def _straight(length=200.0, step=1.0):
 def test_path_interpolation_is_scipy_interp1d_with_navsim_clipping():
   rng = np.random.default_rng(0)
   xy = np.cumsum(rng.uniform(0.2, 2.0, (30, 2)), axis=0)
-  poses = pdm_closed.with_vertex_headings(xy)
+  poses = with_vertex_headings(xy)
   poses = np.concatenate([poses[:10], poses[9:]])  # a repeated joint vertex, as lanes concatenate
   path = pdm_closed.Path(poses)
   unwrapped = poses.copy()
@@ -201,7 +202,7 @@ def test_path_set_interpolates_each_path_as_its_own_path():
   paths = []
   for _ in range(3):
     xy = np.cumsum(rng.uniform(0.2, 2.0, (int(rng.integers(2, 40)), 2)), axis=0)
-    paths.append(pdm_closed.Path(pdm_closed.with_vertex_headings(xy)))
+    paths.append(pdm_closed.Path(with_vertex_headings(xy)))
   which = rng.integers(0, 3, 500)
   d = rng.uniform(-2, 90, 500)
   got = pdm_closed.PathSet(paths).interpolate(which, d)

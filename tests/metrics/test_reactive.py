@@ -10,6 +10,7 @@ import pytest
 from drivefuture_jax.data.navsim import NavsimPaths
 from drivefuture_jax.data.splits import resolve_split
 from drivefuture_jax.data.synthetic import generate
+from drivefuture_jax.geometry import box_corners
 from drivefuture_jax.metrics.pdm import builder, evaluate, geometry, reactive, scorer, toy_scene
 from drivefuture_jax.metrics.pdm.simulation import PACIFICA
 from drivefuture_jax.metrics.pdm.toy_scene import constant_velocity_poses as cv
@@ -43,7 +44,7 @@ def _ego_boxes(states):
 
 def _overlaps(states, boxes, valid):
   """(R,) any step where an agent box overlaps the ego: boxes (R, T, A, 5)."""
-  corners = geometry.box_corners(*np.moveaxis(boxes, -1, 0))
+  corners = box_corners(*np.moveaxis(boxes, -1, 0))
   hit = geometry.boxes_intersect(_ego_boxes(states)[:, :, None], corners) & valid
   return hit.any((1, 2))
 
@@ -218,7 +219,7 @@ def test_ego_cutting_in_leads_by_polygon_distance():
   ego = _states(5.0, 1.6, -0.4, 3.0)
   _, vel, _ = reactive.simulate(cache, ego)
   car = shapely.box(-12.0 - 2.25, -1.0, -12.0 + 2.25, 1.0)
-  box = geometry.box_corners(5.0, 1.6, -0.4, PACIFICA.length, PACIFICA.width)
+  box = box_corners(5.0, 1.6, -0.4, PACIFICA.length, PACIFICA.width)
   gap = car.distance(shapely.Polygon(box))
   assert tuple(cache.idm_box[0, 3:]) == (4.5, 2.0)
   expected = idm_speed(4.0, gap, 3.0 * np.cos(-0.4), 0.0)

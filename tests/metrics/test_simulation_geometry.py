@@ -5,6 +5,7 @@ import pickle
 import numpy as np
 from shapely.geometry import Point, Polygon
 
+from drivefuture_jax.geometry import box_corners
 from drivefuture_jax.metrics import submission
 from drivefuture_jax.metrics.pdm import (
   builder,
@@ -91,8 +92,8 @@ def test_raster_point_in_polygon_matches_shapely():
 
 def test_boxes_intersect_matches_shapely():
   rng = np.random.default_rng(3)
-  a = geometry.box_corners(*rng.uniform([-3, -3, -3, 1, 1], [3, 3, 3, 5, 3], size=(500, 5)).T)
-  b = geometry.box_corners(0.0, 0.0, 0.3, 4.0, 2.0)
+  a = box_corners(*rng.uniform([-3, -3, -3, 1, 1], [3, 3, 3, 5, 3], size=(500, 5)).T)
+  b = box_corners(0.0, 0.0, 0.3, 4.0, 2.0)
   got = geometry.boxes_intersect(a, b[None])
   pb = Polygon(b)
   expect = np.array([Polygon(x).intersects(pb) for x in a])

@@ -1,5 +1,7 @@
 """Polyline and pose helpers shared by the synthetic world, its traffic and its cameras.
 
+Angle wrapping and SE(2) frame changes are the package's (`drivefuture_jax.geometry`).
+
 Polylines are (M, 2) float64 arrays in the map's projected metric frame; arc length is the
 cumulative segment length from the first point.
 """
@@ -8,17 +10,11 @@ from __future__ import annotations
 
 import numpy as np
 
+from drivefuture_jax.geometry import principal_value
 
-def wrap_angle(angle):
-  """Wraps angles to [-pi, pi).
-
-  Args:
-    angle: scalar or array of radians.
-
-  Returns:
-    The wrapped angle(s), same shape.
-  """
-  return (np.asarray(angle) + np.pi) % (2.0 * np.pi) - np.pi
+# The synthetic world's modules call nuPlan's [-pi, pi) wrap by this name; it is
+# `drivefuture_jax.geometry.principal_value` (not `normalize_angle`, whose range is [-pi, pi]).
+wrap_angle = principal_value
 
 
 def arc_length(points: np.ndarray) -> np.ndarray:
@@ -128,7 +124,8 @@ def curvature_at(points: np.ndarray, cum: np.ndarray, s: float, ds: float = 2.0)
   lo, hi = max(s - ds, 0.0), min(s + ds, cum[-1])
   if hi - lo < 1e-3:
     return 0.0
-  return float(wrap_angle(pose_at(points, cum, hi)[2] - pose_at(points, cum, lo)[2]) / (hi - lo))
+  turn = principal_value(pose_at(points, cum, hi)[2] - pose_at(points, cum, lo)[2])
+  return float(turn / (hi - lo))
 
 
 def bezier(p0, h0, p3, h3, step: float = 1.0) -> np.ndarray:

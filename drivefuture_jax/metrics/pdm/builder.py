@@ -14,6 +14,7 @@ import dataclasses
 
 import numpy as np
 
+from drivefuture_jax.geometry import box_corners, global_to_local, normalize_angle, principal_value
 from drivefuture_jax.metrics.pdm import geometry, metric_cache, pdm_closed, reactive, simulation
 from drivefuture_jax.metrics.pdm.metric_cache import (
   DRIVABLE_KINDS,
@@ -110,6 +111,30 @@ def _raster(polygons, origin, size, resolution):
   return geometry.rasterize_polygons(edges, bbox, origin=origin, size=size, resolution=resolution)
 
 
+def interp_columns(x: np.ndarray, xp: np.ndarray, fp: np.ndarray) -> np.ndarray:
+  """`np.interp` of every column of `fp` at once, with numpy's arithmetic (bit for bit).
+
+  Args:
+    x: (M,) query points; xp: (K,) increasing knots; fp: (K, ...) values at the knots.
+
+  Returns:
+    (M, ...) values: fp[j] at a knot or beyond the last, slope * (x - xp[j]) + fp[j] inside
+    (the slope from the knots on both sides), fp[0] before the first knot.
+  """
+  j = np.searchsorted(xp, x, side="right") - 1
+  lo = np.clip(j, 0, len(xp) - 1)
+  hi = np.minimum(lo + 1, len(xp) - 1)
+  shape = (len(x),) + (1,) * (fp.ndim - 1)
+  with np.errstate(invalid="ignore", divide="ignore"):
+    slope = (fp[hi] - fp[lo]) / (xp[hi] - xp[lo]).reshape(shape)
+    out = slope * (x - xp[lo]).reshape(shape) + fp[lo]
+    # numpy retries from the right knot where the left one gives NaN (infinite values).
+    retry = slope * (x - xp[hi]).reshape(shape) + fp[hi]
+  out = np.where(np.isnan(out), retry, out)
+  exact = ((j < 0) | (j >= len(xp) - 1) | (xp[lo] == x)).reshape(shape)
+  return np.where(exact, fp[lo], out)
+
+
 def interpolate_agents(frames: list, num_steps: int):
   """Interpolates 2 Hz agent frames to 10 Hz per track (NAVSIM `_interpolate_gt_observation`).
 
@@ -155,25 +180,27 @@ def interpolate_agents(frames: list, num_steps: int):
   boxes = np.zeros((num_steps, a, 5))
   vel = np.zeros((num_steps, a, 2))
   valid = np.zeros((num_steps, a), dtype=bool)
-  for j in range(a):
-    seen = np.flatnonzero(kp[:, j])
-    b, v = kb[seen, j], kv[seen, j]
-    boxes[:, j, 3:] = b[0, 3:]  # the first object's size
+  if a:
+    boxes[:, :, 3:] = kb[kp.argmax(axis=0), np.arange(a), 3:]  # the first sighting's size
+  # Tracks seen in the same frames share their interpolation: one call per sighting pattern.
+  patterns, group = np.unique(kp.T, axis=0, return_inverse=True)
+  for g, seen_mask in enumerate(patterns):
+    cols = np.flatnonzero(group.reshape(-1) == g)
+    seen = np.flatnonzero(seen_mask)
+    b, v = kb[seen][:, cols], kv[seen][:, cols]  # (F, G, 5), (F, G, 2)
     if len(seen) == 1:
-      boxes[:, j, :3] = b[0, :3]
-      vel[:, j] = v[0]
-      valid[:, j] = True
+      boxes[:, cols, :3] = b[0, :, :3]
+      vel[:, cols] = v[0]
+      valid[:, cols] = True
       continue
     times = frame_s[seen]
     inside = (times[0] <= step_s) & (step_s <= times[-1])
-    ts = step_s[inside]
-    heading = np.unwrap(b[:, 2])
-    for c, values in ((0, b[:, 0]), (1, b[:, 1]), (2, heading)):
-      boxes[inside, j, c] = np.interp(ts, times, values)
-    boxes[inside, j, 2] = simulation.normalize_angle(boxes[inside, j, 2])
-    for c in range(2):
-      vel[inside, j, c] = np.interp(ts, times, v[:, c])
-    valid[:, j] = inside
+    values = np.concatenate([b[..., :2], np.unwrap(b[..., 2:3], axis=0), v], axis=-1)
+    out = interp_columns(step_s[inside], times, values)  # (T_in, G, 5)
+    out[..., 2] = normalize_angle(out[..., 2])
+    boxes[np.ix_(inside, cols, [0, 1, 2])] = out[..., :3]
+    vel[np.ix_(inside, cols, [0, 1])] = out[..., 3:]
+    valid[:, cols] = inside[:, None]
   return boxes, vel, valid, np.asarray(cls, dtype=np.int8), np.asarray(ids, dtype=str)
 
 
@@ -198,7 +225,7 @@ def _past_states(inputs: SceneInputs) -> np.ndarray:
   out = np.zeros((14, 11))
   out[:, 0] = np.interp(t, t_key, poses[:, 0])
   out[:, 1] = np.interp(t, t_key, poses[:, 1])
-  out[:, 2] = simulation.principal_value(np.interp(t, t_key, h))
+  out[:, 2] = principal_value(np.interp(t, t_key, h))
   for k, src in ((3, inputs.ego_velocity), (5, inputs.ego_acceleration)):
     seg = src[c - 3 : c + 1]
     out[:, k] = np.interp(t, t_key, seg[:, 0])
@@ -212,12 +239,7 @@ def _human_future(inputs: SceneInputs) -> np.ndarray:
   fut = inputs.ego_poses[c + 1 : c + 9]
   if len(fut) < 8 or inputs.scene_type == SCENE_SYNTHETIC:
     return np.full((8, 3), np.nan)
-  origin = inputs.ego_poses[c]
-  d = fut[:, :2] - origin[:2]
-  cs, sn = np.cos(origin[2]), np.sin(origin[2])
-  x = cs * d[:, 0] + sn * d[:, 1]
-  y = -sn * d[:, 0] + cs * d[:, 1]
-  return np.stack([x, y, simulation.normalize_angle(fut[:, 2] - origin[2])], -1)
+  return global_to_local(fut, inputs.ego_poses[c])
 
 
 def build_metric_cache(
@@ -254,7 +276,7 @@ def build_metric_cache(
     from drivefuture_jax.metrics.pdm.submetrics import ego_coords
 
     ego_box = ego_coords(ego_state[None])[0, :4]
-    overlap0 = geometry.boxes_intersect(ego_box[None], geometry.box_corners(*boxes[0].T)) & valid[0]
+    overlap0 = geometry.boxes_intersect(ego_box[None], box_corners(*boxes[0].T)) & valid[0]
   # v2's log-replay traffic drops agents that overlap the ego at t = 0; v1.1 scores against the
   # cached observation as it is (`update_detections_tracks` keeps no collided tracks).
   if version == "v2":

@@ -31,10 +31,11 @@ from pathlib import Path
 
 import numpy as np
 
+from drivefuture_jax import geometry
 from drivefuture_jax.data.navsim import NavsimPaths
 from drivefuture_jax.data.splits import Split, resolve_split
 from drivefuture_jax.metrics import submission
-from drivefuture_jax.metrics.pdm import aggregate, caching, scorer, simulation, submetrics
+from drivefuture_jax.metrics.pdm import aggregate, caching, scorer, submetrics
 from drivefuture_jax.metrics.pdm.metric_cache import SCENE_ORIGINAL, MetricCache
 
 METRICS = {"pdms": "v1", "epdms": "v2"}
@@ -317,7 +318,7 @@ def _failed_row(token: str, version: str) -> dict:
 
 def _endpoint(cache: MetricCache, poses: np.ndarray) -> np.ndarray:
   """Global (x, y) of the last output pose (the stage-1 endpoint of the two-stage weights)."""
-  return simulation.local_to_global(poses[-1:], cache.ego_state[:3])[0, :2]
+  return geometry.local_to_global_points(poses[-1, :2], cache.ego_state[:3])
 
 
 def _one_stage_partners(caches: Mapping[str, MetricCache]) -> dict[str, str]:

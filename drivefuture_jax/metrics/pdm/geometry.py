@@ -1,11 +1,11 @@
 """Array geometry for the PDM scorer: oriented boxes, separating-axis tests, polygon rasters.
 
 No shapely on the scoring path, but for the GEOS centroids of colliding boxes (`box_centroids`):
-boxes are (..., 4, 2) corner arrays, map polygons are padded vertex arrays with a bit raster that
-answers point-in-polygon queries exactly. Each raster cell stores two bitmasks over the polygons
-of a group: polygons that contain the whole cell, and polygons whose boundary touches the cell.
-Queries in boundary cells fall back to an exact crossing-number test against that polygon's
-edges, so results do not depend on the resolution.
+boxes are (..., 4, 2) corner arrays (`drivefuture_jax.geometry.box_corners`), map polygons are
+padded vertex arrays with a bit raster that answers point-in-polygon queries exactly. Each raster
+cell stores two bitmasks over the polygons of a group: polygons that contain the whole cell, and
+polygons whose boundary touches the cell. Queries in boundary cells fall back to an exact
+crossing-number test against that polygon's edges, so results do not depend on the resolution.
 
 Shapes: N polygons, V vertices (padded), H x W raster cells, K = ceil(N / 64) bit words.
 Corner order follows NAVSIM's `BBCoordsIndex`: front-left, rear-left, rear-right, front-right.
@@ -18,42 +18,22 @@ import dataclasses
 import numpy as np
 import shapely
 
-
-def box_corners(x, y, heading, length, width) -> np.ndarray:
-  """Corners of oriented boxes centred at (x, y).
-
-  Args:
-    x, y, heading, length, width: broadcastable arrays (...).
-
-  Returns:
-    (..., 4, 2) corners: front-left, rear-left, rear-right, front-right.
-  """
-  x, y, heading, length, width = np.broadcast_arrays(x, y, heading, length, width)
-  c, s = np.cos(heading), np.sin(heading)
-  hl, hw = length / 2.0, width / 2.0
-  lon = np.stack([hl, -hl, -hl, hl], axis=-1)
-  lat = np.stack([hw, hw, -hw, -hw], axis=-1)
-  cx = x[..., None] + lon * c[..., None] - lat * s[..., None]
-  cy = y[..., None] + lon * s[..., None] + lat * c[..., None]
-  return np.stack([cx, cy], axis=-1)
+from drivefuture_jax.geometry import (
+  nuplan_box_corners,
+)
 
 
 def box_centroids(boxes: np.ndarray) -> np.ndarray:
   """GEOS centroids of box polygons as nuPlan builds them: (..., 5) boxes -> (..., 2).
 
-  nuPlan's `OrientedBox` corners are the centre moved by lat * (cos, sin)(h + pi/2) +
-  lon * (cos, sin)(h), and NAVSIM takes `polygon.centroid`; both differ from the box centre in
-  the last bits, which decides nuPlan's NaN relative angle for an agent straight ahead
-  (`submetrics._relative_angle`), so the collision and TTC checks use these centroids.
+  NAVSIM takes `polygon.centroid` of nuPlan's `OrientedBox` corners (`nuplan_box_corners`); it
+  differs from the box centre in the last bits, which decides nuPlan's NaN relative angle for an
+  agent straight ahead (`submetrics._relative_angle`), so the collision and TTC checks use these
+  centroids.
   """
-  x, y, h, length, width = np.moveaxis(np.asarray(boxes, dtype=np.float64), -1, 0)
-  lon = np.stack([length, -length, -length, length], -1) / 2.0
-  lat = np.stack([width, width, -width, -width], -1) / 2.0
-  hh = h[..., None]
-  cx = x[..., None] + ((lat * np.cos(hh + np.pi / 2.0)) + (lon * np.cos(hh)))
-  cy = y[..., None] + ((lat * np.sin(hh + np.pi / 2.0)) + (lon * np.sin(hh)))
-  polygons = shapely.polygons(np.stack([cx, cy], -1))
-  return shapely.get_coordinates(shapely.centroid(polygons)).reshape(np.shape(x) + (2,))
+  boxes = np.asarray(boxes, dtype=np.float64)
+  polygons = shapely.polygons(nuplan_box_corners(*np.moveaxis(boxes, -1, 0)))
+  return shapely.get_coordinates(shapely.centroid(polygons)).reshape(boxes.shape[:-1] + (2,))
 
 
 def _box_axes(corners: np.ndarray) -> np.ndarray:

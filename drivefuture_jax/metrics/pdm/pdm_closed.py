@@ -43,9 +43,14 @@ import numpy as np
 import shapely
 import shapely.ops
 
-from drivefuture_jax.metrics.pdm import geometry
+from drivefuture_jax.geometry import (
+  along_heading,
+  box_corners,
+  normalize_angle,
+  with_vertex_headings,
+)
 from drivefuture_jax.metrics.pdm.metric_cache import OBJECT_CLASSES
-from drivefuture_jax.metrics.pdm.simulation import PACIFICA, VehicleParameters, normalize_angle
+from drivefuture_jax.metrics.pdm.simulation import PACIFICA, VehicleParameters
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -176,13 +181,6 @@ class PathSet:
     return out
 
 
-def with_vertex_headings(line: np.ndarray) -> np.ndarray:
-  """(C, 2) polyline -> (C, 3) poses heading to the next vertex (the last repeats)."""
-  d = np.diff(line, axis=0)
-  h = np.arctan2(d[:, 1], d[:, 0])
-  return np.concatenate([line, np.append(h, h[-1])[:, None]], axis=1)
-
-
 def parallel_path(poses: np.ndarray, offset: float) -> np.ndarray:
   """Vertices moved by `offset` to the left of their heading (`parallel_discrete_path`)."""
   theta = poses[:, 2] + np.pi / 2
@@ -270,8 +268,7 @@ def closed_loop_observation(
     The observation.
   """
   ego_poly = ego_footprints(ego_state[:3], vehicle)
-  h = ego_state[2]
-  centre = ego_state[:2] + vehicle.rear_axle_to_center * np.array([np.cos(h), np.sin(h)])
+  centre = along_heading(ego_state[:3], vehicle.rear_axle_to_center)
   dist = np.hypot(boxes[:, 0] - centre[0], boxes[:, 1] - centre[1])
   cls = np.asarray(classes)
   ok = np.asarray(present, dtype=bool) & (dist <= config.map_radius)
@@ -289,7 +286,7 @@ def closed_loop_observation(
   num_static = len(static)
 
   b = boxes[order]
-  corners = geometry.box_corners(*b.T)  # (n, 4, 2)
+  corners = box_corners(*b.T)  # (n, 4, 2)
   v = velocity[order]
   speed = np.hypot(v[:, 0], v[:, 1])
   forward = np.abs(normalize_angle(b[:, 2] - np.arctan2(v[:, 1], v[:, 0]))) < np.pi / 2
@@ -437,35 +434,28 @@ class PDMClosedGenerator:
     used = np.unique(path_of)
     hits = obs.trees[k].query(self.corridors[used], predicate="intersects")
     keep = ~obs.collided[hits[1]]
+    # Candidate pairs (path, object) in the occupancy map's query order: ties go to the first.
     owner, cand = used[hits[0][keep]], hits[1][keep]
-    # Candidates per path in the occupancy map's query order (ties go to the first), padded.
-    counts = np.bincount(owner, minlength=len(self.paths))
-    width = max(int(counts.max(initial=0)), 1)
-    slot = np.arange(len(owner)) - np.searchsorted(owner, owner)  # position within its path
-    table = np.zeros((len(self.paths), width), dtype=np.int64)
-    valid = np.zeros((len(self.paths), width), dtype=bool)
-    table[owner, slot] = cand
-    valid[owner, slot] = True
     current = self.progress[rows, t - 1]
-    prev = self.poses[rows, t - 1]
-    lengths = np.array([p.length for p in self.paths])
+    has = sets_speed = np.zeros(n, dtype=bool)
+    gap = speed = np.zeros(n)
     if len(cand):
-      progress = shapely.line_locate_point(
-        self.linestrings[:, None], obs.centroids[k][table]
-      )  # (paths, width)
-      objects = table[path_of]  # (n, width)
-      dist = shapely.distance(ego_footprints(prev, self.vehicle)[:, None], obs.polygons[k][objects])
-      ahead = valid[path_of] & (progress[path_of] > current[:, None])
-      masked = np.where(ahead, dist, np.inf)
-      nearest = np.argmin(masked, axis=1)
-      has = ahead.any(axis=1)
-      gap = masked[np.arange(n), nearest]
-      obj = objects[np.arange(n), nearest]
-      speed = np.cos(normalize_angle(obs.heading[obj] - prev[:, 2])) * obs.speed[obj]
-      sets_speed = has & ~obs.is_red_light[obj]
-    else:
-      has = sets_speed = np.zeros(n, dtype=bool)
-      gap = speed = np.zeros(n)
+      progress = shapely.line_locate_point(self.linestrings[owner], obs.centroids[k, cand])
+      ahead = (path_of[:, None] == owner[None]) & (progress[None] > current[:, None])
+      row, pair = np.nonzero(ahead)
+      if len(row):
+        # Polygon distances only where a proposal can take the object as its lead.
+        need, slot = np.unique(row, return_inverse=True)
+        feet = ego_footprints(self.poses[rows, t - 1][need], self.vehicle)
+        masked = np.full(ahead.shape, np.inf)
+        masked[row, pair] = shapely.distance(feet[slot], obs.polygons[k, cand[pair]])
+        nearest = np.argmin(masked, axis=1)
+        has = ahead.any(axis=1)
+        gap = masked[np.arange(n), nearest]
+        obj = cand[nearest]
+        heading = self.poses[rows, t - 1, 2]
+        speed = np.cos(normalize_angle(obs.heading[obj] - heading)) * obs.speed[obj]
+        sets_speed = has & ~obs.is_red_light[obj]
     # NAVSIM fills one record per path, proposal after proposal: a field a proposal does not set
     # keeps the previous proposal's value (0 for the first). Forward fill within each path.
     first = np.searchsorted(path_of, path_of)
@@ -473,7 +463,7 @@ class PDMClosedGenerator:
     last_speed = np.maximum.accumulate(np.where(sets_speed, order, -1))
     last_free = np.maximum.accumulate(np.where(~has, order, -1))
     lead = self.lead[rows, t]
-    lead[:, 0] = np.where(has, current + gap, lengths[path_of])
+    lead[:, 0] = np.where(has, current + gap, self.path_set.length[path_of])
     lead[:, 1] = np.where(last_speed >= first, speed[np.maximum(last_speed, 0)], 0.0)
     lead[:, 2] = np.where(last_free >= first, self.vehicle.length / 2, 0.0)
 

@@ -75,6 +75,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from drivefuture_jax.geometry import box_corners, principal_value
 from drivefuture_jax.metrics.pdm import geometry
 from drivefuture_jax.metrics.pdm.simulation import PACIFICA
 
@@ -241,7 +242,7 @@ def idm_arrays(
   # A snapped box is kept unless it meets the ego or a box kept before it (vehicles in order):
   # one pairwise test matrix, then the sequential acceptance.
   if snaps:
-    corners = geometry.box_corners(*np.stack([b for _, b, _, _, _ in snaps]).T)
+    corners = box_corners(*np.stack([b for _, b, _, _, _ in snaps]).T)
     meets = geometry.boxes_intersect(corners[:, None], corners[None, :])
     meets_ego = geometry.boxes_intersect(corners, ego_box[None])
   kept: list[int] = []
@@ -521,7 +522,7 @@ def _pose_at(path, cum, s, m):
   p0, p1 = path[idx], path[idx + 1]
   xy = p0[:, :2] + w[:, None] * (p1[:, :2] - p0[:, :2])
   # InterpolatedPath interpolates the unwrapped heading, i.e. the short way between vertices.
-  dh = jnp.mod(p1[:, 2] - p0[:, 2] + jnp.pi, 2 * jnp.pi) - jnp.pi
+  dh = principal_value(p1[:, 2] - p0[:, 2])
   return jnp.concatenate([xy, (p0[:, 2] + w * dh)[:, None]], -1)
 
 
@@ -740,8 +741,8 @@ def simulate(cache, ego_states: np.ndarray, config: ReactiveConfig = ReactiveCon
   valid[:, 1:, idm] = active
   if len(parked):
     # Standing vehicles are added where they do not touch a simulated vehicle.
-    pc = geometry.box_corners(*np.moveaxis(box0[parked], -1, 0))  # (Q, 4, 2)
-    ac = geometry.box_corners(*np.moveaxis(cur, -1, 0))  # (R, T - 1, N, 4, 2)
+    pc = box_corners(*np.moveaxis(box0[parked], -1, 0))  # (Q, 4, 2)
+    ac = box_corners(*np.moveaxis(cur, -1, 0))  # (R, T - 1, N, 4, 2)
     hit = geometry.boxes_intersect(pc[:, None], ac[:, :, None]) & active[:, :, None]
     show = ~hit.any(-1)  # (R, T - 1, Q)
     sub = boxes[:, 1:, parked]

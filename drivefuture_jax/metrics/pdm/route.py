@@ -19,21 +19,19 @@ import shapely
 
 from drivefuture_jax.data.maps import NuplanMap
 from drivefuture_jax.data.navsim import RouteError
-from drivefuture_jax.metrics.pdm.simulation import PACIFICA, normalize_angle
+from drivefuture_jax.geometry import (
+  along_heading,
+  box_corners,
+  normalize_angle,
+  with_vertex_headings,
+)
+from drivefuture_jax.metrics.pdm.simulation import PACIFICA
 
 HEADING_ERROR_THRESHOLD = np.pi / 4
 DISPLACEMENT_ERROR_THRESHOLD = 3.0
 SEARCH_DEPTH_BACKWARD = 15
 SEARCH_DEPTH_FORWARD = 30
 CENTERLINE_SEARCH_DEPTH = 30
-
-
-def _discrete_path(line: np.ndarray) -> np.ndarray:
-  """(M, 2) polyline -> (M, 3) poses; heading of each vertex towards the next (last repeats)."""
-  d = np.diff(line, axis=0)
-  h = np.arctan2(d[:, 1], d[:, 0]) if len(d) else np.zeros(0)
-  h = np.concatenate([h, h[-1:]]) if len(h) else np.zeros(len(line))
-  return np.concatenate([line, h[:, None]], axis=1)
 
 
 class RoadGraph:
@@ -126,7 +124,7 @@ class RoadGraph:
         "the map is incomplete; regenerate or download it again"
       )
     geom = self.map.layer("baseline_paths").geometries[self._baseline_row[lane_id]]
-    path = _discrete_path(shapely.get_coordinates(geom)[:, :2])
+    path = with_vertex_headings(shapely.get_coordinates(geom)[:, :2])
     self._paths[lane_id] = path
     return path
 
@@ -306,13 +304,8 @@ def correct_route(graph: RoadGraph, pose: np.ndarray, route_roadblock_ids) -> li
 
 def _ego_footprint(pose: np.ndarray):
   """Shapely polygon of the ego box at a rear-axle pose."""
-  from drivefuture_jax.metrics.pdm.geometry import box_corners
-
-  c, s = np.cos(pose[2]), np.sin(pose[2])
-  off = PACIFICA.rear_axle_to_center
-  corners = box_corners(
-    pose[0] + off * c, pose[1] + off * s, pose[2], PACIFICA.length, PACIFICA.width
-  )
+  centre = along_heading(pose, PACIFICA.rear_axle_to_center)
+  corners = box_corners(centre[0], centre[1], pose[2], PACIFICA.length, PACIFICA.width)
   return shapely.Polygon(corners)
 
 

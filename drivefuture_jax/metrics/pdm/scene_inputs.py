@@ -13,12 +13,13 @@ from __future__ import annotations
 
 import numpy as np
 
+from drivefuture_jax import geometry
 from drivefuture_jax.data.maps import NuplanMap
 from drivefuture_jax.data.scenes import Scene
 from drivefuture_jax.metrics.pdm import route
 from drivefuture_jax.metrics.pdm.builder import AgentFrame, MapPolygon, SceneInputs
 from drivefuture_jax.metrics.pdm.metric_cache import SCENE_ORIGINAL, SCENE_SYNTHETIC
-from drivefuture_jax.metrics.pdm.simulation import PACIFICA, normalize_angle
+from drivefuture_jax.metrics.pdm.simulation import PACIFICA
 
 MAP_RADIUS = 100.0
 
@@ -29,15 +30,11 @@ def _agent_frame(frame) -> AgentFrame:
   if ann is None or len(ann) == 0:
     empty = np.zeros((0,), dtype=str)
     return AgentFrame(np.zeros((0, 5)), np.zeros((0, 2)), empty, empty)
-  x0, y0, h0 = (float(v) for v in frame.ego_pose)
-  c, s = np.cos(h0), np.sin(h0)
+  ego = np.asarray(frame.ego_pose, dtype=np.float64)
   b = np.asarray(ann.boxes, dtype=np.float64)
-  gx = x0 + c * b[:, 0] - s * b[:, 1]
-  gy = y0 + s * b[:, 0] + c * b[:, 1]
-  gh = normalize_angle(b[:, 6] + h0)
-  v = np.asarray(ann.velocities, dtype=np.float64)[:, :2]
-  gv = np.stack([c * v[:, 0] - s * v[:, 1], s * v[:, 0] + c * v[:, 1]], -1)
-  boxes = np.stack([gx, gy, gh, b[:, 3], b[:, 4]], -1)
+  pose = geometry.local_to_global(b[:, [0, 1, 6]], ego)
+  gv = geometry.rotate(np.asarray(ann.velocities, dtype=np.float64)[:, :2], ego[2])
+  boxes = np.concatenate([pose, b[:, 3:5]], -1)
   return AgentFrame(boxes, gv, np.asarray(ann.track_tokens, dtype=str), np.asarray(ann.names, str))
 
 
@@ -95,7 +92,7 @@ def scene_inputs(scene: Scene, nuplan_map: NuplanMap) -> SceneInputs:
   poses = np.stack([np.asarray(f.ego_pose, dtype=np.float64) for f in frames])
   graph = route.road_graph(nuplan_map)
   pose = poses[current]
-  center = pose[:2] + PACIFICA.rear_axle_to_center * np.array([np.cos(pose[2]), np.sin(pose[2])])
+  center = geometry.along_heading(pose, PACIFICA.rear_axle_to_center)
   # The route correction needs the corrected ids before the on-route flags are known.
   nearby = drivable_polygons(graph, center, ())
   nearby_lanes = [p.id for p in nearby if p.kind in ("lane", "lane_connector")]

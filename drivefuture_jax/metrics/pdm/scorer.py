@@ -16,6 +16,7 @@ from typing import Literal
 
 import numpy as np
 
+from drivefuture_jax import geometry
 from drivefuture_jax.metrics.pdm import reactive, simulation, submetrics
 from drivefuture_jax.metrics.pdm.metric_cache import SCENE_ORIGINAL, MetricCache
 
@@ -203,14 +204,14 @@ def _normalise_progress(raw, prod, ref_masked, config):
 def _states_for(cache: MetricCache, poses: np.ndarray, human: bool) -> tuple[np.ndarray, int]:
   """Reference poses (rows, 41, 3) of [proposals, PDM-Closed, human?] in global coordinates."""
   origin = cache.ego_state[:3]
-  glob = simulation.local_to_global(poses, origin[None])
+  glob = geometry.local_to_global(poses, origin)
   start = cache.timestamp_us
   rows = [
     simulation.interpolate_poses(glob, np.broadcast_to(origin, (len(poses), 3)), start_us=start)
   ]
   rows.append(simulation.resample_reference(cache.pdm_closed_poses, start)[None])
   if human:
-    hg = simulation.local_to_global(cache.human_future[None], origin[None])
+    hg = geometry.local_to_global(cache.human_future[None], origin)
     rows.append(simulation.interpolate_poses(hg, origin[None], start_us=start))
   return np.concatenate(rows, axis=0), len(rows) - 1
 
@@ -228,7 +229,7 @@ def simulate_poses(cache: MetricCache, poses: np.ndarray) -> np.ndarray:
   pz = np.asarray(poses, dtype=np.float64)
   pz = pz[None] if pz.ndim == 2 else pz
   origin = cache.ego_state[:3]
-  glob = simulation.local_to_global(pz, origin[None])
+  glob = geometry.local_to_global(pz, origin)
   ref = simulation.interpolate_poses(
     glob, np.broadcast_to(origin, (len(pz), 3)), start_us=cache.timestamp_us
   )

@@ -19,6 +19,8 @@ import functools
 
 import numpy as np
 
+from drivefuture_jax.geometry import local_to_global, normalize_angle, principal_value
+
 
 class StateIndex(enum.IntEnum):
   """Channels of a simulated ego state (NAVSIM `StateIndex`)."""
@@ -95,34 +97,6 @@ class BicycleConfig:
 
 
 INITIAL_CURVATURE_PENALTY = 1e-10
-
-
-def normalize_angle(angle: np.ndarray) -> np.ndarray:
-  """Wraps angles to [-pi, pi] with arctan2 (NAVSIM `normalize_angle`)."""
-  return np.arctan2(np.sin(angle), np.cos(angle))
-
-
-def principal_value(angle: np.ndarray) -> np.ndarray:
-  """Wraps angles to [-pi, pi) as nuPlan's `principal_value`."""
-  return (angle + np.pi) % (2.0 * np.pi) - np.pi
-
-
-def local_to_global(poses: np.ndarray, origin: np.ndarray) -> np.ndarray:
-  """Transforms local rear-axle poses into the global frame of `origin`.
-
-  Args:
-    poses: (..., N, 3) local (x, y, heading).
-    origin: (..., 3) global pose of the local frame.
-
-  Returns:
-    (..., N, 3) global poses (heading wrapped by `normalize_angle`).
-  """
-  ox, oy, oh = origin[..., 0:1], origin[..., 1:2], origin[..., 2:3]
-  c, s = np.cos(oh), np.sin(oh)
-  x = ox + c * poses[..., 0] - s * poses[..., 1]
-  y = oy + s * poses[..., 0] + c * poses[..., 1]
-  h = normalize_angle(oh + poses[..., 2])
-  return np.stack([x, y, h], axis=-1)
 
 
 def navsim_times_us(start_us: int, offsets_s: np.ndarray) -> np.ndarray:
@@ -563,7 +537,7 @@ def simulate_local_trajectories(
   if poses.ndim != 3 or poses.shape[-1] != 3:
     raise ValueError(f"poses must be (P, N, 3) local (x, y, heading), got shape {poses.shape}")
   origin = np.asarray(ego_state[:3], dtype=np.float64)
-  global_poses = local_to_global(poses, origin[None])
+  global_poses = local_to_global(poses, origin)
   reference = interpolate_poses(
     global_poses,
     np.broadcast_to(origin, (poses.shape[0], 3)),

@@ -15,6 +15,7 @@ import functools
 import numpy as np
 from scipy.signal import savgol_filter
 
+from drivefuture_jax.geometry import along_heading, box_corners
 from drivefuture_jax.metrics.pdm import geometry
 from drivefuture_jax.metrics.pdm.metric_cache import (
   DRIVABLE_KINDS,
@@ -37,11 +38,10 @@ def ego_coords(states: np.ndarray, vehicle: VehicleParameters = PACIFICA) -> np.
   Returns:
     (..., 5, 2): front-left, rear-left, rear-right, front-right, centre.
   """
+  centre = along_heading(states[..., :3], vehicle.rear_axle_to_center)
   h = states[..., StateIndex.HEADING]
-  cx = states[..., 0] + vehicle.rear_axle_to_center * np.cos(h)
-  cy = states[..., 1] + vehicle.rear_axle_to_center * np.sin(h)
-  corners = geometry.box_corners(cx, cy, h, vehicle.length, vehicle.width)
-  return np.concatenate([corners, np.stack([cx, cy], -1)[..., None, :]], axis=-2)
+  corners = box_corners(centre[..., 0], centre[..., 1], h, vehicle.length, vehicle.width)
+  return np.concatenate([corners, centre[..., None, :]], axis=-2)
 
 
 # Drivable-area layers of NAVSIM's `_calculate_ego_area` (ROADBLOCK, INTERSECTION, DRIVABLE_AREA,
@@ -269,7 +269,7 @@ def no_at_fault_collision(states, coords, areas, cache, vehicle=PACIFICA, traffi
   else:
     box, track_speed = boxes[ip, it, ia], speed0[ip, ia]
   ego_box = coords[ip, it, :4]
-  agent_corners = geometry.box_corners(*np.moveaxis(box, -1, 0))
+  agent_corners = box_corners(*np.moveaxis(box, -1, 0))
   st = states[ip, it]
   ego_speed = np.hypot(st[:, StateIndex.VELOCITY_X], st[:, StateIndex.VELOCITY_Y])
   is_agent = cache.agent_class[ia] < NUM_AGENT_CLASSES
