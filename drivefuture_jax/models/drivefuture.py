@@ -19,8 +19,8 @@ from drivefuture_jax.models.adapter import FutureAlignmentAdapter
 from drivefuture_jax.models.backbones import make_backbone
 from drivefuture_jax.models.bev_encoder import BEVEncoder, BEVSemanticHead
 from drivefuture_jax.models.dit import DiTPlanner
+from drivefuture_jax.models.latent_dynamics import LatentDynamicsPredictor
 from drivefuture_jax.models.trajectory_tokenizer import TrajectoryTokenizer
-from drivefuture_jax.models.world_model import LatentDynamicsPredictor
 
 Array = jax.Array
 

@@ -175,8 +175,3 @@ def sinusoidal_embedding(t: Array, dim: int, max_period: float = 10000.0) -> Arr
   if dim % 2:
     emb = jnp.concatenate([emb, jnp.zeros_like(emb[..., :1])], axis=-1)
   return emb
-
-
-def count_params(module: nnx.Module) -> int:
-  """Number of scalars in a module's nnx.Params."""
-  return sum(x.size for x in jax.tree.leaves(nnx.state(module, nnx.Param)))
