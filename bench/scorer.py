@@ -4,11 +4,11 @@ Scenes are synthetic straight roads with a few agents and a red light. Run:
 `python bench/scorer.py [--repeats N]`; it prints
 `reactive: <ms> ms per 100 proposals, <ms> ms per rollout` (the reactive IDM traffic of two-stage
 scoring, about 20 simulated vehicles, steady state), the same over the first pass (which
-compiles), the speed-up over the per-rollout shapely reference of the tests (NAVSIM's algorithm,
-one rollout), `reactive curved: <ms> ms per 100 proposals, <ms> ms per rollout` (7 vehicles on
+compiles), `reactive curved: <ms> ms per 100 proposals, <ms> ms per rollout` (7 vehicles on
 circular arcs with a vertex every metre, as the lane connectors of intersections, about 100 path
 segments each) and then, as the last line,
-`scorer: <ms> ms per 100 proposals, <ms> ms per scene cache`.
+`scorer: <ms> ms per 100 proposals, <ms> ms per scene cache`. The speed against NAVSIM's own
+code is measured where NAVSIM runs, by `tools/navsim_diff.py`.
 
 `--reference [REV]` also times the scorer as of git revision REV (default: the last revision
 before the vectorised simulation and collision checks), alternating fresh processes of both for
@@ -83,14 +83,9 @@ def measure_reactive(repeats: int) -> dict[str, float]:
   """Timings in ms of `reactive.simulate` (the traffic alone) on the benchmark scenes.
 
   Keys: proposals (100 rollouts at once), rollout (one rollout, the common case in evaluation),
-  first_proposals and first_rollout (the same per call over the first pass, which compiles),
-  shapely (one rollout of the per-rollout shapely reference, NAVSIM's algorithm).
+  first_proposals and first_rollout (the same per call over the first pass, which compiles).
   """
   from drivefuture_jax.metrics.pdm import builder, reactive, scorer, toy_scene
-
-  if str(REPO) not in sys.path:
-    sys.path.insert(0, str(REPO))
-  from tests.metrics.reactive_reference import shapely_reference
 
   rng = np.random.default_rng(1)
   caches = [
@@ -116,19 +111,13 @@ def measure_reactive(repeats: int) -> dict[str, float]:
   out = {"first_proposals": per_call(slice(None)), "first_rollout": per_call(slice(0, 1))}
   out["proposals"] = per_call(slice(None))
   out["rollout"] = per_call(slice(0, 1), rounds=5)
-  t0 = time.perf_counter()
-  shapely_reference(caches[0], states[0][:1])
-  out["shapely"] = (time.perf_counter() - t0) * 1e3
   return out
 
 
 def _curved_cache(rng, token):
   """Synthetic cache: 7 IDM vehicles on 3 crossing arcs of 100 m with a vertex every metre."""
   from drivefuture_jax.metrics.pdm import reactive
-
-  if str(REPO) not in sys.path:
-    sys.path.insert(0, str(REPO))
-  from tests.metrics.reactive_reference import idm_only_cache
+  from drivefuture_jax.metrics.pdm.toy_scene import idm_only_cache
 
   lanes = []
   for _ in range(3):
@@ -240,7 +229,6 @@ def main():
       f"reactive first pass (compiling): {r['first_proposals']:.0f} ms per 100 proposals, "
       f"{r['first_rollout']:.0f} ms per rollout"
     )
-    print(f"reactive vs per-rollout shapely reference: {r['shapely'] / r['rollout']:.1f}x")
     r = measure_reactive_curved(args.repeats)
     print(
       f"reactive curved: {r['proposals']:.1f} ms per 100 proposals, {r['rollout']:.1f} ms per "

@@ -39,33 +39,6 @@ def _box_corners(x, y, heading, length, width):
   return np.stack([x[..., None] + lon * c - lat * s, y[..., None] + lon * s + lat * c], -1)
 
 
-def idm_only_cache(token, boxes, paths, progress, speed):
-  """A cache-like namespace of IDM vehicles only (no map, no logged agents to replay).
-
-  Args:
-    token: its token; boxes: (A, 5) snapped boxes; paths: (A, M, 3) IDM paths;
-    progress, speed: (A,) initial progress along the path and speed.
-  """
-  import types
-
-  boxes = np.asarray(boxes, dtype=np.float64)
-  a = len(boxes)
-  return types.SimpleNamespace(
-    token=token,
-    idm_mode=np.full(a, MODE_IDM, dtype=np.int8),
-    idm_path=np.stack(paths),
-    idm_path_length=np.array([_arc(p[:, :2])[-1] for p in paths]),
-    idm_progress=np.asarray(progress, dtype=np.float64),
-    idm_speed=np.asarray(speed, dtype=np.float64),
-    idm_target_velocity=np.full(a, 10.0),
-    idm_box=boxes,
-    idm_parked=np.zeros(a, dtype=bool),
-    agent_boxes=np.broadcast_to(boxes, (41, a, 5)).copy(),
-    agent_velocity=np.zeros((41, a, 2)),
-    agent_valid_raw=np.ones((41, a), dtype=bool),
-  )
-
-
 def idm_speed(v, gap, lead_v, rear, target=10.0):
   """One forward Euler IDM step of speed v with the default config."""
   s_star = C.min_gap_to_lead_agent + v * C.headway_time + v * (v - lead_v) / (2 * np.sqrt(2.0))

@@ -15,7 +15,6 @@ from drivefuture_jax.metrics.pdm import builder, evaluate, geometry, reactive, s
 from drivefuture_jax.metrics.pdm.simulation import PACIFICA
 from drivefuture_jax.metrics.pdm.toy_scene import constant_velocity_poses as cv
 from tests.metrics.reactive_reference import (
-  idm_only_cache,
   idm_speed,
   sequential_numpy,
   shapely_reference,
@@ -302,7 +301,7 @@ def _random_cache(rng, curved=False, spacing=4.0):
     paths.append(lane)
     prog.append(s)
     speed.append(rng.uniform(0, 12))
-  return idm_only_cache("random", boxes, paths, prog, speed)
+  return toy_scene.idm_only_cache("random", boxes, paths, prog, speed)
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])

@@ -431,7 +431,7 @@ class PDMClosedGenerator:
     k = obs.sample(t)
     path_of = self.path_of[rows]
     n = len(path_of)
-    used = np.unique(path_of)
+    used = path_of[np.flatnonzero(np.diff(path_of, prepend=-1))]  # path_of is sorted
     hits = obs.trees[k].query(self.corridors[used], predicate="intersects")
     keep = ~obs.collided[hits[1]]
     # Candidate pairs (path, object) in the occupancy map's query order: ties go to the first.
@@ -445,7 +445,8 @@ class PDMClosedGenerator:
       row, pair = np.nonzero(ahead)
       if len(row):
         # Polygon distances only where a proposal can take the object as its lead.
-        need, slot = np.unique(row, return_inverse=True)
+        starts = np.diff(row, prepend=-1) != 0  # rows come sorted from np.nonzero
+        need, slot = row[starts], np.cumsum(starts) - 1
         feet = ego_footprints(self.poses[rows, t - 1][need], self.vehicle)
         masked = np.full(ahead.shape, np.inf)
         masked[row, pair] = shapely.distance(feet[slot], obs.polygons[k, cand[pair]])

@@ -1,16 +1,20 @@
-"""A hand-built straight-road scene for tests and benchmarks of the PDM scorer.
+"""Hand-built scenes for tests and benchmarks of the PDM scorer.
 
 Road along +x: the ego's route lane y in [-1.75, 1.75], an oncoming lane y in [1.75, 5.25], both
 inside one roadblock from x = -50 to x = 250; an intersection polygon and a red-light lane
-connector can be added at chosen x ranges. Units are metres and seconds.
+connector can be added at chosen x ranges (`straight_road_inputs`); IDM vehicles on given paths
+and nothing else (`idm_only_cache`, for the reactive traffic alone). Units are metres and seconds.
 """
 
 from __future__ import annotations
+
+import types
 
 import numpy as np
 from shapely.geometry import box
 
 from drivefuture_jax.metrics.pdm.builder import AgentFrame, MapPolygon, SceneInputs
+from drivefuture_jax.metrics.pdm.reactive import MODE_IDM, _arc
 
 LANE_WIDTH = 3.5
 
@@ -124,3 +128,30 @@ def constant_velocity_poses(vx: float, vy: float = 0.0, heading: float = 0.0) ->
   """(8, 3) local poses at 0.5 s of a straight constant-velocity motion."""
   t = np.arange(1, 9) * 0.5
   return np.stack([vx * t, vy * t, np.full(8, heading)], -1)
+
+
+def idm_only_cache(token: str, boxes, paths, progress, speed) -> types.SimpleNamespace:
+  """A cache-like namespace of IDM vehicles only (no map, no logged agents to replay).
+
+  It holds the fields `reactive.simulate` reads, 41 steps of 0.1 s.
+
+  Args:
+    token: its token; boxes: (A, 5) snapped boxes; paths: (A, M, 3) IDM paths;
+    progress, speed: (A,) initial progress along the path and speed.
+  """
+  boxes = np.asarray(boxes, dtype=np.float64)
+  a = len(boxes)
+  return types.SimpleNamespace(
+    token=token,
+    idm_mode=np.full(a, MODE_IDM, dtype=np.int8),
+    idm_path=np.stack(paths),
+    idm_path_length=np.array([_arc(p[:, :2])[-1] for p in paths]),
+    idm_progress=np.asarray(progress, dtype=np.float64),
+    idm_speed=np.asarray(speed, dtype=np.float64),
+    idm_target_velocity=np.full(a, 10.0),
+    idm_box=boxes,
+    idm_parked=np.zeros(a, dtype=bool),
+    agent_boxes=np.broadcast_to(boxes, (41, a, 5)).copy(),
+    agent_velocity=np.zeros((41, a, 2)),
+    agent_valid_raw=np.ones((41, a), dtype=bool),
+  )
