@@ -137,6 +137,7 @@ def _run_planner(args, overrides) -> dict:
     num_plots=args.num_plots,
     workers=args.workers or default_workers(),
     human_filter=args.human_filter,
+    traffic=None if args.traffic == "auto" else args.traffic,
     progress=not args.no_progress,
   )
 

@@ -91,6 +91,7 @@ def get_config() -> ml_collections.ConfigDict:
   t.checkpoint_keep = 3
   t.checkpoint_every_epochs = 1
   t.log_every = 50
+  t.wandb_project = ""  # a Weights & Biases project to log to (needs `pip install wandb`)
 
   # ---- data ----------------------------------------------------------------------------------
   data = c.data = ml_collections.ConfigDict()

@@ -256,6 +256,7 @@ def evaluate(
   num_plots: int = 4,
   workers: int = 1,
   human_filter: str = "post_fix",
+  traffic: str | None = None,
   progress: bool = True,
   team: Mapping[str, str] | None = None,
 ) -> dict:
@@ -272,6 +273,7 @@ def evaluate(
     num_plots: BEV plots written to output/plots.
     workers: metric-cache processes.
     human_filter: the v2 human filter variant.
+    traffic: "log_replay" or "reactive_idm"; None: NAVSIM's choice for the split.
     progress: progress bars.
     team: submission metadata (team_name, authors, email, institution, country).
 
@@ -311,6 +313,7 @@ def evaluate(
     output_dir=output,
     workers=workers,
     human_filter=human_filter,
+    traffic=traffic,
     progress=progress,
   )
   summary["planner"] = planner

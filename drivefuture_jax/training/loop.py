@@ -142,7 +142,7 @@ def run_training(
   graphdef, params = nnx.split(model)
   optimizer, lr_schedule = make_optimizer(
     learning_rate=t.learning_rate,
-    name=t.get("optimizer", "adam"),
+    name=t.optimizer,
     grad_clip=t.grad_clip,
     grad_accum=t.grad_accum,
     warmup_steps=t.warmup_steps,
@@ -187,9 +187,7 @@ def run_training(
   )
 
   is_main = jax.process_index() == 0
-  logger = MetricLogger(
-    workdir, wandb_project=t.get("wandb_project", ""), config=config, enabled=is_main
-  )
+  logger = MetricLogger(workdir, wandb_project=t.wandb_project, config=config, enabled=is_main)
   bar = tqdm(
     total=total_steps,
     initial=start,
@@ -234,7 +232,7 @@ def run_training(
           logger.write(step, last)
           bar.set_postfix(loss=f"{last['loss']:.3f}", alpha=f"{last['alpha']:.2f}")
           pending.clear()
-        epoch_end = step % (steps_per_epoch * t.get("checkpoint_every_epochs", 1)) == 0
+        epoch_end = step % (steps_per_epoch * t.checkpoint_every_epochs) == 0
         if epoch_end or step == total_steps:
           save(wait=step == total_steps)  # epoch saves run in the background
         if flag["signal"] is not None:

@@ -2,15 +2,17 @@
 mismatch refusal."""
 
 import dataclasses
+import sys
 
 import jax
 import numpy as np
 import pytest
 
+from drivefuture_jax.config_utils import load_config
 from drivefuture_jax.training.checkpointing import CheckpointError
-from drivefuture_jax.training.logging import read_metrics
+from drivefuture_jax.training.logging import MetricLogger, read_metrics
 from drivefuture_jax.training.loop import ArrayTrainData, NonFiniteLossError, run_training
-from tests.conftest import random_batch, tiny_config
+from tests.conftest import ROOT, random_batch, tiny_config
 
 
 def _config(extra=()):
@@ -68,3 +70,11 @@ def test_non_finite_loss_stops_without_saving(tmp_path):
   with pytest.raises(NonFiniteLossError, match="non-finite plan loss at step 1"):
     run_training(config, tmp_path, _make_data(arrays), progress=False, max_steps=4)
   assert not list((tmp_path / "checkpoints").glob("[0-9]*"))
+
+
+def test_wandb_project_is_a_config_field_with_a_clear_error_without_wandb(tmp_path, monkeypatch):
+  config = load_config(ROOT / "configs" / "demo.py", ["train.wandb_project=my-project"])
+  assert config.train.wandb_project == "my-project"
+  monkeypatch.setitem(sys.modules, "wandb", None)  # as if not installed
+  with pytest.raises(ImportError, match="pip install wandb"):
+    MetricLogger(tmp_path, wandb_project=config.train.wandb_project)

@@ -121,6 +121,21 @@ def test_evaluate_a_trained_run_on_a_split_given_as_a_yaml_path(runs, tmp_path):
   assert summary["tokens"] > 0 and summary["valid"] == summary["tokens"]
 
 
+@pytest.mark.parametrize("source", ["model", "baseline"])
+def test_evaluate_passes_the_traffic_choice_on(runs, tmp_path, source):
+  # synthetic_test is one-stage (log replay by default): --traffic must reach the scorer.
+  out = tmp_path / "out"
+  args = ["--split", "synthetic_test", "--output", str(out), "--traffic", "reactive_idm"]
+  if source == "model":
+    args += ["--workdir", str(runs["full"])]
+  else:
+    args += ["--baseline", "constant_velocity", "--config", str(ROOT / "configs" / "demo.py")]
+    args += [f"--config.{o}" for o in TINY_TRAIN_OVERRIDES]
+  res = _evaluate(runs, *args, "--num-plots", "0", "--workers", "1")
+  assert res.returncode == 0, res.stderr[-3000:]
+  assert json.loads((out / "summary.json").read_text())["traffic"] == "reactive_idm"
+
+
 @pytest.mark.parametrize(
   "args, message",
   [
