@@ -5,7 +5,7 @@
   python evaluate.py --split synthetic_test --baseline constant_velocity --config configs/demo.py
   python evaluate.py --split SPLIT --predictions FILE --metric {pdms,epdms} --output DIR
 
-SPLIT is a split name, or a path to a split YAML: ours (configs/splits/), one flat file with
+SPLIT is a split name, or a path to a split YAML: ours (drivefuture_jax/splits/), one flat file with
 `data_split:` and NAVSIM's SceneFilter fields, or NAVSIM's train_test_split / scene_filter YAML.
 Split tokens without a prediction and predictions for other tokens are reported on stderr.
 Model and baseline runs write scores.csv, summary.json, proposals.npz, submission.pkl and plots/

@@ -1,6 +1,6 @@
 """Splits: `--split NAME` -> data folder, SceneFilter and (two-stage) stage-1/stage-2 grouping.
 
-A split file of ours (`configs/splits/<name>.yaml`) says:
+A split file of ours (`drivefuture_jax/splits/<name>.yaml`, package data) says:
 
 ```
 name: navtest
@@ -55,7 +55,8 @@ from drivefuture_jax.data.navsim import (
 )
 from drivefuture_jax.data.scenes import SceneFilter, SceneLoader
 
-SPLITS_DIR = Path(__file__).resolve().parents[2] / "configs" / "splits"
+# Shipped inside the package (package data), so an installed copy has them too.
+SPLITS_DIR = Path(__file__).resolve().parents[1] / "splits"
 """Our split files (in the source tree)."""
 
 _FILTER_FIELDS = {f.name for f in dataclasses.fields(SceneFilter)}

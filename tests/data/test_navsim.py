@@ -544,7 +544,7 @@ def test_split_errors(tmp_path, paths):
 
 @pytest.mark.parametrize("name", ["navtrain", "navtest", "navhard_two_stage", "warmup_two_stage"])
 def test_repository_split_files_resolve_against_a_navsim_checkout(tmp_path, name):
-  spec = yaml.safe_load((REPO / "configs" / "splits" / f"{name}.yaml").read_text())
+  spec = yaml.safe_load((splits.SPLITS_DIR / f"{name}.yaml").read_text())
   two_stage = name.endswith("two_stage")
   sf = {
     "num_history_frames": 4,
@@ -564,7 +564,7 @@ def test_repository_split_files_resolve_against_a_navsim_checkout(tmp_path, name
 
 @pytest.mark.parametrize("name", ["synthetic_train", "synthetic_test", "synthetic_hard_two_stage"])
 def test_synthetic_split_files_parse(name):
-  spec = yaml.safe_load((REPO / "configs" / "splits" / f"{name}.yaml").read_text())
+  spec = yaml.safe_load((splits.SPLITS_DIR / f"{name}.yaml").read_text())
   assert spec["data_split"].startswith("synthetic_")
   assert set(spec) <= splits._OUR_KEYS
 
