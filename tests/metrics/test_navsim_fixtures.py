@@ -21,6 +21,8 @@ from drivefuture_jax.data.splits import resolve_split
 from drivefuture_jax.metrics.pdm import caching, metric_cache, simulation
 from drivefuture_jax.metrics.pdm.evaluate import COLUMNS, load_predictions, score_predictions
 
+pytestmark = pytest.mark.slow
+
 DATA = Path(__file__).parent / "data" / "navsim_official" / "world_0"
 CONFIGS = sorted(p.name for p in DATA.glob("official_*"))
 CONTINUOUS = ("ego_progress", "score", "two_frame_extended_comfort")

@@ -14,6 +14,8 @@ import pytest
 
 from tests.conftest import ROOT, TINY_TRAIN_OVERRIDES
 
+pytestmark = pytest.mark.slow
+
 
 def _env(world):
   return {
