@@ -127,12 +127,19 @@ class BEVSemanticHead(nnx.Module):
   ):
     self.bev_grid = tuple(bev_grid)
     self.out_size = tuple(out_size)
+    if len(self.bev_grid) != 2 or len(self.out_size) != 2:
+      raise ValueError(f"bev_grid {bev_grid} and out_size {out_size} must be (H, W) pairs")
+    if min(self.bev_grid) < 1 or any(o < s for s, o in zip(self.bev_grid, self.out_size)):
+      raise ValueError(
+        f"BEV map {out_size} must be at least the token grid {bev_grid} in both axes: the "
+        "decoder only upsamples"
+      )
+    # Each step doubles the map; the last one stops at the exact size (a partial step when the
+    # map is not the grid times a power of two).
     sizes, size = [], self.bev_grid
     while size != self.out_size:
       size = tuple(min(2 * s, o) for s, o in zip(size, self.out_size, strict=True))
       sizes.append(size)
-      if len(sizes) > 16:
-        raise ValueError(f"BEV map {out_size} is not reachable by doubling grid {bev_grid}")
     self.sizes = tuple(sizes)
     chans = [d_model]
     for _ in sizes:

@@ -222,3 +222,13 @@ def test_pool_to_grid_block_means_against_numpy():
   resized = pool(jnp.asarray(x), (3, 4))  # not a divisor: antialiased resize
   assert resized.shape == (2, 3, 4, 3)
   np.testing.assert_allclose(np.asarray(resized).mean(), x.mean(), atol=0.1)
+
+
+def test_semantic_head_upsamples_by_doubling_to_the_exact_size():
+  rngs = nnx.Rngs(0)
+  head = BEVSemanticHead(8, bev_grid=(2, 2), out_size=(8, 6), num_classes=3, rngs=rngs)
+  assert head.sizes == ((4, 4), (8, 6))  # the last step stops at the map's size
+  logits = head(jnp.zeros((1, 4, 8)))
+  assert logits.shape == (1, 8, 6, 3)
+  with pytest.raises(ValueError, match="only upsamples"):
+    BEVSemanticHead(8, bev_grid=(4, 4), out_size=(2, 8), num_classes=3, rngs=rngs)
