@@ -129,7 +129,9 @@ class BEVSemanticHead(nnx.Module):
     self.out_size = tuple(out_size)
     if len(self.bev_grid) != 2 or len(self.out_size) != 2:
       raise ValueError(f"bev_grid {bev_grid} and out_size {out_size} must be (H, W) pairs")
-    if min(self.bev_grid) < 1 or any(o < s for s, o in zip(self.bev_grid, self.out_size)):
+    if min(self.bev_grid) < 1 or any(
+      o < s for s, o in zip(self.bev_grid, self.out_size, strict=True)
+    ):
       raise ValueError(
         f"BEV map {out_size} must be at least the token grid {bev_grid} in both axes: the "
         "decoder only upsamples"
