@@ -24,7 +24,7 @@ class StepConfig:
     total_epochs: E of alpha(e).
     latent_align_beta, latent_align_e0: alpha(e) = 1 - sigmoid(beta (e - e0 E)).
     force_alpha_one: ablation switch.
-    ema_decay: 0 disables EMA.
+    ema_decay: 0 disables EMA; it is updated once per optimizer update.
     grad_accum: micro-steps per optimizer update (for the learning-rate metric).
   """
 
@@ -75,8 +75,11 @@ def make_train_step(
     params = optax.apply_updates(state.params, updates)
     ema = state.ema_params
     if step_cfg.ema_decay > 0:
+      # Once per optimizer update: optax.MultiSteps applies one on every grad_accum-th
+      # micro-step (its counter runs with state.step); in between the parameters stand still.
       d = step_cfg.ema_decay
-      ema = jax.tree.map(lambda e, p: d * e + (1 - d) * p, ema, params)
+      updated = (state.step + 1) % step_cfg.grad_accum == 0
+      ema = jax.tree.map(lambda e, p: jnp.where(updated, d * e + (1 - d) * p, e), ema, params)
     metrics = dict(
       metrics,
       grad_norm=optax.tree_utils.tree_norm(grads),

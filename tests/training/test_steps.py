@@ -192,7 +192,8 @@ def test_gradient_accumulation_equals_one_step_on_the_joined_batch():
 
   Micro-batches [x0, x0] then [x1, x1] have the mean gradient of the joined batch [x0, x1], so
   they must give the parameters that [x0, x1] twice gives, and that update must be one SGD step
-  along the joined batch's gradient (norm: the step's grad_norm metric). One compiled program,
+  along the joined batch's gradient (norm: the step's grad_norm metric); the EMA moves once, with
+  that update, not on the accumulating micro-step. One compiled program,
   since every micro-batch has the same shape. The BEV loss alone is used: unlike the sampled
   diffusion timesteps and noise it does not depend on the step's key.
   """
@@ -203,6 +204,7 @@ def test_gradient_accumulation_equals_one_step_on_the_joined_batch():
     graphdef,
     loss_cfg=LossConfig(lambda_plan=0.0),
     grad_accum=2,
+    ema_decay=0.5,
     name="sgd",
     learning_rate=lr,
     grad_clip=0.0,
@@ -210,13 +212,19 @@ def test_gradient_accumulation_equals_one_step_on_the_joined_batch():
   step = jax.jit(step, compiler_options=FAST_COMPILE)
   batch = _batch(2, seed=2)
   take = lambda rows: jax.tree.map(lambda x: x[np.asarray(rows)], batch)
-  start = TrainState.create(params, optimizer, seed=0, ema=False)
+  start = TrainState.create(params, optimizer, seed=0, ema=True)
 
   s, m_first = step(start, take([0, 0]))
   chex.assert_trees_all_equal(s.params, params)  # accumulating: no update yet
+  chex.assert_trees_all_equal(s.ema_params, params)  # EMA moves once per optimizer update
   assert int(s.step) == 1
   split, _ = step(s, take([1, 1]))
   assert int(split.step) == 2
+  ema_ref = jax.tree.map(lambda e, p: 0.5 * e + 0.5 * p, params, split.params)
+  chex.assert_trees_all_close(split.ema_params, ema_ref, rtol=1e-6, atol=1e-7)
+  third, _ = step(split, take([0, 0]))  # accumulating again: parameters and EMA stand still
+  chex.assert_trees_all_equal(third.params, split.params)
+  chex.assert_trees_all_equal(third.ema_params, split.ema_params)
 
   s, m_joined = step(start, batch)
   joined, _ = step(s, batch)
