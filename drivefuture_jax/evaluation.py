@@ -29,11 +29,11 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 from flax import nnx
-from tqdm.auto import tqdm
 
 from drivefuture_jax.diffusion.sampler import make_sample_fn, sampler_config_from_config
 from drivefuture_jax.models.drivefuture import DriveFuture, model_kwargs_from_config
 from drivefuture_jax.models.trajectory_tokenizer import kinematic_rollout
+from drivefuture_jax.progress import progress_bar
 from drivefuture_jax.training import mesh as mesh_lib
 from drivefuture_jax.training.checkpointing import (
   Checkpointer,
@@ -195,7 +195,9 @@ def plan_split(
   it = pipeline.eval_iterator(cache, global_batch_size=bs, sharding=mesh_lib.batch_sharding(mesh))
   n_batches = -(-len(cache) // bs)
   try:
-    for i, batch in enumerate(tqdm(it, total=n_batches, desc="planning", disable=not progress)):
+    for i, batch in enumerate(
+      progress_bar(it, total=n_batches, desc="planning", disable=not progress)
+    ):
       part = parts / f"part_{i:06d}.npz"
       if part.exists():
         continue

@@ -44,6 +44,7 @@ from drivefuture_jax.data.features import FeatureSettings, compute_features
 from drivefuture_jax.data.navsim import NavsimDataError, NavsimPaths, SensorFileError
 from drivefuture_jax.data.scenes import SceneWindow, load_synthetic_scene, scene_from_window
 from drivefuture_jax.data.splits import Split, resolve_split
+from drivefuture_jax.progress import progress_bar
 
 CACHE_FORMAT_VERSION = 1
 SETTINGS_FILE = "settings.json"
@@ -461,7 +462,7 @@ def build_cache(
     workers: worker processes; 0 computes in this process.
     paths: data roots (default: environment).
     tokens: build only these tokens of the split (the manifest then lists only those).
-    progress: show a tqdm progress bar.
+    progress: show a progress bar (`drivefuture_jax.progress`).
 
   Returns:
     The report (also printed by the command line).
@@ -562,9 +563,7 @@ def _write_manifest(path, manifest, entries, split_name, wanted, skipped) -> Non
 
 
 def _run(tasks: Sequence, context: _WorkerContext, workers: int, progress: bool):
-  from tqdm import tqdm
-
-  bar = tqdm(total=len(tasks), unit="token", desc="feature cache", disable=not progress)
+  bar = progress_bar(total=len(tasks), unit="token", desc="feature cache", disable=not progress)
   try:
     if workers <= 0:
       _init_worker(context)

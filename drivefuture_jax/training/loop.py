@@ -17,11 +17,11 @@ from typing import Protocol
 import jax
 import numpy as np
 from flax import nnx
-from tqdm.auto import tqdm
 
 from drivefuture_jax.diffusion.schedules import DDPMSchedule
 from drivefuture_jax.losses import loss_config_from_config
 from drivefuture_jax.models.drivefuture import model_from_config
+from drivefuture_jax.progress import progress_bar
 from drivefuture_jax.training import mesh as mesh_lib
 from drivefuture_jax.training.checkpointing import (
   Checkpointer,
@@ -120,7 +120,7 @@ def run_training(
     workdir: run directory (checkpoints/, metrics.jsonl, tensorboard/, config.json).
     make_data: `make_data(batch_sharding, global_batch) -> TrainData`.
     mesh: device mesh (default: all devices on `data`).
-    progress: show a tqdm bar.
+    progress: show a progress bar (`drivefuture_jax.progress`).
     max_steps: stop after this many micro-steps in total (for tests); default epochs x steps.
 
   Returns:
@@ -188,12 +188,11 @@ def run_training(
 
   is_main = jax.process_index() == 0
   logger = MetricLogger(workdir, wandb_project=t.wandb_project, config=config, enabled=is_main)
-  bar = tqdm(
+  bar = progress_bar(
     total=total_steps,
     initial=start,
     disable=not (progress and is_main),
     unit="step",
-    dynamic_ncols=True,
     desc="train",
   )
   pending: list[tuple[int, dict]] = []

@@ -18,8 +18,6 @@ import zipfile
 from collections.abc import Iterable
 from pathlib import Path
 
-from tqdm import tqdm
-
 from drivefuture_jax.data.maps import get_map
 from drivefuture_jax.data.navsim import NavsimDataError, NavsimPaths
 from drivefuture_jax.data.scenes import (
@@ -37,6 +35,7 @@ from drivefuture_jax.metrics.pdm.metric_cache import (
   load_metric_cache,
   save_metric_cache,
 )
+from drivefuture_jax.progress import progress_bar
 
 VERSIONS = ("v1", "v2")
 FUTURE_FRAMES = {"v1": 10, "v2": 8}
@@ -161,7 +160,7 @@ def build_metric_caches(
     tokens: tokens to cache (default: all of the loader's).
     workers: processes; 1 builds in this process.
     force: rebuild existing caches.
-    progress: show a tqdm bar.
+    progress: show a progress bar (`drivefuture_jax.progress`).
 
   Returns:
     The report (files per token, failures with reasons).
@@ -186,7 +185,9 @@ def build_metric_caches(
     else:
       report.stale += path.is_file() and not force
       todo.append((token, task, path))
-  bar = tqdm(total=len(todo), desc=f"metric cache {version}", disable=not progress or not todo)
+  bar = progress_bar(
+    total=len(todo), desc=f"metric cache {version}", disable=not progress or not todo
+  )
 
   def done(token, reason, path):
     if reason is None:

@@ -37,6 +37,7 @@ from drivefuture_jax.data.splits import Split, resolve_split
 from drivefuture_jax.metrics import submission
 from drivefuture_jax.metrics.pdm import aggregate, caching, scorer, submetrics
 from drivefuture_jax.metrics.pdm.metric_cache import SCENE_ORIGINAL, MetricCache
+from drivefuture_jax.progress import progress_bar
 
 METRICS = {"pdms": "v1", "epdms": "v2"}
 COLUMNS = {
@@ -425,9 +426,7 @@ def score_predictions(
         states[t] = scorer.simulate_poses(caches[t], preds[t])[0]
       return states[t]
 
-    from tqdm import tqdm
-
-    for t in tqdm(pending, desc=f"scoring {metric}", disable=not progress or not pending):
+    for t in progress_bar(pending, desc=f"scoring {metric}", disable=not progress or not pending):
       if t not in caches:
         scores.add({**_failed_row(t, version), **_geometry_nan(two_stage)})
         continue
