@@ -14,18 +14,46 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 DATA_AXIS = "data"
 
-_MULTIHOST_ENV = ("JAX_COORDINATOR_ADDRESS", "COORDINATOR_ADDRESS")
+_COORDINATOR_ENV = ("JAX_COORDINATOR_ADDRESS", "COORDINATOR_ADDRESS")
+
+
+def _env_int(name: str) -> int | None:
+  raw = os.environ.get(name)
+  if raw is None or raw == "":
+    return None
+  try:
+    return int(raw)
+  except ValueError:
+    raise ValueError(f"{name}={raw!r} is not an integer") from None
 
 
 def maybe_initialize_distributed() -> bool:
-  """Calls `jax.distributed.initialize()` when launched multi-host (coordinator variable set,
-  or under SLURM with several tasks). Returns whether it did."""
-  slurm = int(os.environ.get("SLURM_NTASKS", "1")) > 1
-  if any(os.environ.get(v) for v in _MULTIHOST_ENV) or slurm:
-    if not jax.distributed.is_initialized():
-      jax.distributed.initialize()
+  """Calls `jax.distributed.initialize()` when launched on several processes. Returns whether.
+
+  Two launches are understood: SLURM with several tasks (jax reads SLURM's own variables), and a
+  hand launch with `JAX_COORDINATOR_ADDRESS=host:port` plus `JAX_NUM_PROCESSES` and
+  `JAX_PROCESS_ID` on every process (jax itself reads only the address).
+  """
+  coordinator = next((os.environ[v] for v in _COORDINATOR_ENV if os.environ.get(v)), None)
+  slurm = (_env_int("SLURM_NTASKS") or 1) > 1
+  if not (coordinator or slurm):
+    return False
+  if jax.distributed.is_initialized():
     return True
-  return False
+  kwargs = {}
+  if coordinator:
+    count, index = _env_int("JAX_NUM_PROCESSES"), _env_int("JAX_PROCESS_ID")
+    if (count is None or index is None) and not slurm:
+      raise ValueError(
+        f"JAX_COORDINATOR_ADDRESS={coordinator} is set but JAX_NUM_PROCESSES and JAX_PROCESS_ID "
+        "are not: set both on every process (for example JAX_NUM_PROCESSES=2 and "
+        "JAX_PROCESS_ID=0 on the first, 1 on the second)"
+      )
+    if count is not None and index is not None and not 0 <= index < count:
+      raise ValueError(f"JAX_PROCESS_ID={index} is not in [0, JAX_NUM_PROCESSES={count})")
+    kwargs = dict(coordinator_address=coordinator, num_processes=count, process_id=index)
+  jax.distributed.initialize(**kwargs)
+  return True
 
 
 def make_mesh(devices=None) -> Mesh:
