@@ -39,7 +39,7 @@ def get_config() -> ml_collections.ConfigDict:
   c.sampler.num_proposals = 16
   c.sampler.num_steps = 100
   c.train.epochs = 60
-  c.train.batch_size = 8
+  c.train.batch_size = 8  # per device
   c.train.grad_accum = 1
   c.train.learning_rate = 3e-4
   c.train.ema_decay = (

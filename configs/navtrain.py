@@ -80,7 +80,7 @@ def get_config() -> ml_collections.ConfigDict:
   t.latent_align_beta = 0.25  # per epoch (design choice 3)
   t.latent_align_e0 = 0.83  # fraction of the epochs
   t.epochs = 100
-  t.batch_size = 16
+  t.batch_size = 16  # per device: 16 x 8 GPUs x 5 accumulation = 640 samples per update
   t.grad_accum = 5
   t.optimizer = "adam"  # adam | adamw | sgd
   t.learning_rate = 1e-4

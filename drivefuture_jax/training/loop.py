@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import json
 import logging
 import pathlib
 import signal
@@ -118,7 +119,8 @@ def run_training(
   Args:
     config: the full ConfigDict (model, diffusion, train sections).
     workdir: run directory (checkpoints/, metrics.jsonl, tensorboard/, config.json).
-    make_data: `make_data(batch_sharding, global_batch) -> TrainData`.
+    make_data: `make_data(batch_sharding, global_batch) -> TrainData`; the global batch is
+      `train.batch_size` (per device) times the mesh's devices (`mesh.BatchSizes`).
     mesh: device mesh (default: all devices on `data`).
     progress: show a progress bar (`drivefuture_jax.progress`).
     max_steps: stop after this many micro-steps in total (for tests); default epochs x steps.
@@ -131,8 +133,8 @@ def run_training(
   mesh = mesh or mesh_lib.make_mesh()
   check_config_matches(workdir, config)
   t = config.train
-  mesh_lib.check_global_batch(t.batch_size, mesh)
-  data = make_data(mesh_lib.batch_sharding(mesh), t.batch_size)
+  sizes = mesh_lib.batch_sizes(t.batch_size, t.grad_accum, mesh)
+  data = make_data(mesh_lib.batch_sharding(mesh), sizes.global_batch)
   steps_per_epoch = data.steps_per_epoch
   total_steps = int(t.epochs * steps_per_epoch)
   if max_steps is not None:
@@ -164,6 +166,15 @@ def run_training(
     start = 0
   if jax.process_index() == 0:
     save_config_json(workdir, config)
+    info = dataclasses.asdict(sizes) | {
+      "global_batch": sizes.global_batch,
+      "update_batch": sizes.update_batch,
+      "steps_per_epoch": steps_per_epoch,
+    }
+    (workdir / "batch.json").write_text(json.dumps(info, indent=2) + "\n")
+    if progress:
+      print(f"{sizes.describe()}; {steps_per_epoch} micro-steps per epoch", flush=True)
+  log.info("%s; %d micro-steps per epoch", sizes.describe(), steps_per_epoch)
 
   train_step = jax.jit(
     make_train_step(
@@ -226,7 +237,7 @@ def run_training(
           check_finite()
           now = time.perf_counter()
           last = {k: float(v) for k, v in pending[-1][1].items()}
-          last["samples_per_s"] = (step - n_last) * t.batch_size / max(now - t_last, 1e-9)
+          last["samples_per_s"] = (step - n_last) * sizes.global_batch / max(now - t_last, 1e-9)
           t_last, n_last = now, step
           logger.write(step, last)
           bar.set_postfix(loss=f"{last['loss']:.3f}", alpha=f"{last['alpha']:.2f}")

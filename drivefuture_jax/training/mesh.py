@@ -6,6 +6,7 @@ on `data`, parameters and optimizer state are replicated.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 
 import jax
@@ -71,12 +72,49 @@ def replicated(mesh: Mesh) -> NamedSharding:
   return NamedSharding(mesh, PartitionSpec())
 
 
-def check_global_batch(global_batch: int, mesh: Mesh) -> int:
-  """The per-process batch, after checking that the global batch divides over the devices."""
-  n = mesh.devices.size
-  if global_batch % n:
-    raise ValueError(
-      f"global batch {global_batch} does not divide over {n} devices; set "
-      f"--config.train.batch_size to a multiple of {n}"
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class BatchSizes:
+  """Samples per step, as the paper's multi-GPU setup counts them.
+
+  `train.batch_size` is per device (NAVSIM's Lightning setup, and the paper's "batch size 16
+  per step" on 8 GPUs); gradient accumulation averages `grad_accum` micro-batches per update.
+  """
+
+  per_device: int
+  devices: int
+  processes: int
+  grad_accum: int
+
+  def __post_init__(self):
+    if min(self.per_device, self.devices, self.processes, self.grad_accum) < 1:
+      raise ValueError(f"batch sizes and counts must be >= 1: {self}")
+
+  @property
+  def global_batch(self) -> int:
+    """Samples of one micro-step over all devices."""
+    return self.per_device * self.devices
+
+  @property
+  def per_process(self) -> int:
+    return self.global_batch // self.processes
+
+  @property
+  def update_batch(self) -> int:
+    """Samples behind one optimizer update."""
+    return self.global_batch * self.grad_accum
+
+  def describe(self) -> str:
+    return (
+      f"batch {self.per_device} per device x {self.devices} devices ({self.processes} "
+      f"processes) x {self.grad_accum} accumulation = {self.update_batch} per update"
     )
-  return global_batch // jax.process_count()
+
+
+def batch_sizes(per_device: int, grad_accum: int, mesh: Mesh) -> BatchSizes:
+  """The batch sizes of `train.batch_size` (per device) on `mesh`."""
+  return BatchSizes(
+    per_device=int(per_device),
+    devices=int(mesh.devices.size),
+    processes=jax.process_count(),
+    grad_accum=int(grad_accum),
+  )

@@ -23,14 +23,16 @@ SCRIPT = textwrap.dedent(
   # SGD: parameters are then linear in the gradients, so float tolerance applies to them too
   # (Adam turns float noise in gradients that are zero in exact arithmetic, such as key
   # biases, into steps of up to the learning rate).
-  config = tiny_config(
-    ["train.batch_size=4", "train.epochs=1", "train.log_every=1", "train.optimizer='sgd'"]
-  )
-  batch = random_batch(config, 8, seed=1)
+  def config_for(devices):
+    # train.batch_size is per device: 4 x 1 and 1 x 4 are the same global batch.
+    return tiny_config([f"train.batch_size={4 // devices}", "train.epochs=1",
+                        "train.log_every=1", "train.optimizer='sgd'"])
+  batch = random_batch(config_for(1), 8, seed=1)
   arrays = {f.name: np.asarray(getattr(batch, f.name)) for f in dataclasses.fields(batch)}
   make = lambda sharding, bs: ArrayTrainData(arrays, sharding, bs, seed=0)
   out = {}
   for n in (1, 4):
+    config = config_for(n)
     workdir = tempfile.mkdtemp()
     mesh = mesh_lib.make_mesh(jax.devices()[:n])
     res = run_training(config, workdir, make, mesh=mesh, progress=False, max_steps=2)
