@@ -475,7 +475,9 @@ def write_log(
   token_rng = np.random.default_rng([seed, plan.index, 2])
   config = traffic.HARD if plan.hard else traffic.NORMAL
   time_offset = float(rng.uniform(0.0, 600.0))
-  trace = traffic.simulate(world, rng, config, num_frames, time_offset)
+  # A stream of its own, so that the wobble leaves the traffic and the tokens as they were.
+  wobble = traffic.EgoWobble.draw(np.random.default_rng([seed, plan.index, 3]))
+  trace = traffic.simulate(world, rng, config, num_frames, time_offset, wobble)
   log_name = log_name_of(seed, plan, num_frames)
   log_token = token_rng.bytes(8).hex()
   tokens = [token_rng.bytes(8).hex() for _ in range(num_frames)]

@@ -8,7 +8,9 @@ and a crosswalk with a pedestrian on its lane. Curves lower the desired speed (2
 Some vehicles brake hard for a few seconds at random; a lead car placed in front of the ego often
 does, so the ego's future depends on what happens ahead. Pedestrians cross mid-block crosswalks
 when the approaching traffic can stop, others walk along the walkways; parked cars, cones and
-barriers stand still.
+barriers stand still. The logged ego keeps a few centimetres off its lane centre (`EgoWobble`),
+as a human driver does; the simulation itself is lane-based, so the wobble moves only the logged
+pose, never the traffic.
 """
 
 from __future__ import annotations
@@ -26,6 +28,16 @@ EGO_LENGTH, EGO_WIDTH, EGO_HEIGHT = 5.176, 2.297, 1.777
 EGO_REAR_AXLE_TO_CENTER = 1.461
 LOOKAHEAD_M = 70.0
 LATERAL_ACCEL = 2.0
+EGO_WOBBLE_BIAS_M = (0.02, 0.03)
+EGO_WOBBLE_AMPLITUDE_M = (0.004, 0.008)
+EGO_WOBBLE_WAVELENGTH_M = (40.0, 150.0)
+EGO_WOBBLE_TERMS = 2
+"""The logged ego's lateral offset from its lane centre: a constant bias of |b| in
+EGO_WOBBLE_BIAS_M (random side) plus EGO_WOBBLE_TERMS slow sinusoids of distance driven, each of
+amplitude in EGO_WOBBLE_AMPLITUDE_M and wavelength in EGO_WOBBLE_WAVELENGTH_M, so |offset| stays
+within 0.4..4.6 cm and never crosses the centre. Without it the ego drives exactly on lane
+centres, collinear to the last bit with the agents on its lane, a case real logs never show
+(nuPlan's TTC relative angle is an unclipped arccos, NaN straight ahead)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -64,6 +76,71 @@ HARD = TrafficConfig(
 )
 
 
+@dataclasses.dataclass(frozen=True)
+class EgoWobble:
+  """Smooth lateral offset of the logged ego from its lane centre, a function of distance driven.
+
+  offset(s) = bias + sum_k amplitude_k * sin(wavenumber_k * s + phase_k), positive to the left.
+  A function of distance, not time, so a standing ego stands still.
+
+  Attributes:
+    bias: constant offset in metres (|bias| > sum of the amplitudes).
+    amplitudes: (K,) metres.
+    wavenumbers: (K,) rad per metre driven.
+    phases: (K,) rad.
+  """
+
+  bias: float
+  amplitudes: tuple
+  wavenumbers: tuple
+  phases: tuple
+
+  @classmethod
+  def draw(cls, rng: np.random.Generator) -> EgoWobble:
+    """A log's wobble (see EGO_WOBBLE_BIAS_M)."""
+    side = 1.0 if rng.random() < 0.5 else -1.0
+    bias = side * float(rng.uniform(*EGO_WOBBLE_BIAS_M))
+    amplitudes = rng.uniform(*EGO_WOBBLE_AMPLITUDE_M, size=EGO_WOBBLE_TERMS)
+    wavelengths = rng.uniform(*EGO_WOBBLE_WAVELENGTH_M, size=EGO_WOBBLE_TERMS)
+    phases = rng.uniform(0.0, 2.0 * np.pi, size=EGO_WOBBLE_TERMS)
+    return cls(
+      bias,
+      tuple(float(a) for a in amplitudes),
+      tuple(float(2.0 * np.pi / w) for w in wavelengths),
+      tuple(float(p) for p in phases),
+    )
+
+  def offset(self, s: float) -> tuple[float, float, float]:
+    """(offset, d offset / ds, d^2 offset / ds^2) at distance driven `s`."""
+    a, k = np.asarray(self.amplitudes), np.asarray(self.wavenumbers)
+    arg = k * s + np.asarray(self.phases)
+    return (
+      float(self.bias + np.sum(a * np.sin(arg))),
+      float(np.sum(a * k * np.cos(arg))),
+      float(-np.sum(a * k * k * np.sin(arg))),
+    )
+
+  def shift(self, pose: tuple, kappa: float, s: float) -> tuple:
+    """The lane-centre pose `pose` (curvature `kappa`) moved onto the offset path.
+
+    With the centre c(s), its unit tangent t and left normal n, the path c + d n has the tangent
+    t (1 - kappa d) + n d': the heading turns by atan2(d', 1 - kappa d), the speed scales by
+    |that tangent| and the curvature is kappa + d'' to first order in d.
+
+    Returns:
+      ((x, y, yaw), speed factor, curvature).
+    """
+    x, y, yaw = pose
+    d, d1, d2 = self.offset(s)
+    along = 1.0 - kappa * d
+    moved = (
+      float(x - np.sin(yaw) * d),
+      float(y + np.cos(yaw) * d),
+      float(geo.wrap_angle(yaw + np.arctan2(d1, along))),
+    )
+    return moved, float(np.hypot(along, d1)), kappa + d2
+
+
 @dataclasses.dataclass
 class _Vehicle:
   track: str
@@ -85,6 +162,7 @@ class _Vehicle:
   brakes: tuple = ()
   committed: set = dataclasses.field(default_factory=set)
   is_ego: bool = False
+  odometer: float = 0.0  # metres driven since spawning
 
 
 @dataclasses.dataclass
@@ -109,7 +187,7 @@ class FrameState:
 
   Attributes:
     time_s: seconds since the first frame.
-    ego: (x, y, yaw) of the ego rear axle.
+    ego: (x, y, yaw) of the ego rear axle (moved by the simulation's EgoWobble, if any).
     ego_speed: m/s along the heading.
     ego_accel: (longitudinal, lateral) acceleration in m/s^2, ego frame.
     ego_yaw_rate: rad/s.
@@ -164,6 +242,7 @@ class Simulation:
     config: traffic density and events.
     time_offset_s: world clock at the first frame (phases the traffic lights).
     duration_s: seconds from the first to the last frame.
+    wobble: the logged ego's offset from its lane centre (None: exactly on it).
   """
 
   def __init__(
@@ -173,9 +252,11 @@ class Simulation:
     config: TrafficConfig,
     time_offset_s: float,
     duration_s: float,
+    wobble: EgoWobble | None = None,
   ):
     self.world = world
     self.rng = rng
+    self.wobble = wobble
     self.config = config
     self.t = time_offset_s - config.warmup_s
     self.t_first = time_offset_s
@@ -477,7 +558,9 @@ class Simulation:
     for v, a in zip(self.vehicles, accels, strict=True):
       v_new = max(0.0, v.v + a * DT)
       v.a = (v_new - v.v) / DT
-      v.s += 0.5 * (v.v + v_new) * DT
+      ds = 0.5 * (v.v + v_new) * DT
+      v.s += ds
+      v.odometer += ds
       v.v = v_new
       while v.s > self.world.elements[v.route[v.idx]].length:
         v.s -= self.world.elements[v.route[v.idx]].length
@@ -543,19 +626,23 @@ class Simulation:
       names.append(name)
       tracks.append(track)
     ego = self.ego
-    x, y, yaw = self._pose(ego)
+    pose = self._pose(ego)
     e = self.world.elements[ego.route[ego.idx]]
     kappa = geo.curvature_at(e.centerline, e.cum, ego.s)
+    stretch = 1.0
+    if self.wobble is not None:
+      pose, stretch, kappa = self.wobble.shift(pose, kappa, ego.odometer)
+    ego_speed = ego.v * stretch
     lights = np.array(
       [(f, self.world.light_state(f, self.t)) for f in self.world.light_connectors()],
       dtype=np.int64,
     ).reshape(-1, 2)
     return FrameState(
       time_s=round(self.t - self.t_first, 6),
-      ego=(x, y, yaw),
-      ego_speed=ego.v,
-      ego_accel=(ego.a, ego.v * ego.v * kappa),
-      ego_yaw_rate=ego.v * kappa,
+      ego=pose,
+      ego_speed=ego_speed,
+      ego_accel=(ego.a * stretch, ego_speed * ego_speed * kappa),
+      ego_yaw_rate=ego_speed * kappa,
       ego_element=ego.route[ego.idx],
       boxes=np.array(boxes, dtype=np.float64).reshape(-1, 7),
       velocities=np.array(vels, dtype=np.float64).reshape(-1, 2),
@@ -572,6 +659,7 @@ def simulate(
   config: TrafficConfig,
   num_frames: int,
   time_offset_s: float,
+  wobble: EgoWobble | None = None,
 ) -> Trace:
   """Simulates one log and samples it at 2 Hz.
 
@@ -581,12 +669,13 @@ def simulate(
     config: traffic density and events.
     num_frames: number of 2 Hz frames.
     time_offset_s: world clock at the first frame.
+    wobble: the logged ego's offset from its lane centre (None: exactly on it).
 
   Returns:
     The trace: per-frame states and the ego route's roadblock ids.
   """
   duration = (num_frames - 1) * DT * STEPS_PER_FRAME
-  sim = Simulation(world, rng, config, time_offset_s, duration)
+  sim = Simulation(world, rng, config, time_offset_s, duration, wobble)
   for _ in range(int(round(config.warmup_s / DT))):
     sim.step()
   first_idx = sim.ego.idx
@@ -611,4 +700,14 @@ def simulate(
   return Trace(frames=frames, route_roadblocks=roadblocks, ego_route=list(route))
 
 
-__all__ = ["GREEN", "HARD", "NORMAL", "RED", "YELLOW", "FrameState", "Trace", "simulate"]
+__all__ = [
+  "GREEN",
+  "HARD",
+  "NORMAL",
+  "RED",
+  "YELLOW",
+  "EgoWobble",
+  "FrameState",
+  "Trace",
+  "simulate",
+]
