@@ -29,10 +29,8 @@ def get_config() -> ml_collections.ConfigDict:
   m.bev_size = (128, 256)  # BEV semantic map, 0.25 m per pixel
   m.horizon = 8  # 8 poses at 0.5 s
   m.dt = 0.5
-  m.traj_mean = (
-    2.9502,
-    0.0607,
-  )  # per-step (dx, dy) statistics; `python -m drivefuture_jax.data.stats`
+  # Per-step (dx, dy) statistics: set by train.py from data.traj_stats, kept in config.json.
+  m.traj_mean = (2.9502, 0.0607)
   m.traj_std = (4.5253, 5.0728)
   m.wm_queries = 16  # K future queries
   m.wm_layers = 4
@@ -108,5 +106,7 @@ def get_config() -> ml_collections.ConfigDict:
   data.num_agents = 30  # nearest vehicle boxes kept for agent heads
   data.jpeg_quality = 90  # cached panoramas
   data.allow_missing_history = False  # True: repeat frame t where t - 0.5 s has no images
-  data.traj_stats_file = ""  # `python -m drivefuture_jax.data.stats` output; "" = model.traj_*
+  # Trajectory statistics: "" the training split's own (from its feature cache), "navtrain"
+  # navtrain's published ones, or a `python -m drivefuture_jax.data.stats` file.
+  data.traj_stats = ""
   return c

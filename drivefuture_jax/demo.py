@@ -4,11 +4,11 @@
 
 Steps (each skipped when its output exists, so a rerun continues):
   1. a synthetic world in NAVSIM's formats under OUT/world (logs, sensor blobs, maps, splits);
-  2. trajectory statistics of synthetic_train (design choice 4) -> OUT/traj_stats.json;
-  3. training of configs/demo.py on synthetic_train (feature cache first) -> OUT/train;
-  4. evaluation on synthetic_test: DriveFuture with PFG, the same model with PFG off, and the
+  2. training of configs/demo.py on synthetic_train (feature cache first, then the trajectory
+     statistics of its split, design choice 4) -> OUT/train;
+  3. evaluation on synthetic_test: DriveFuture with PFG, the same model with PFG off, and the
      constant-velocity, kinematic and human baselines -> OUT/eval/<name>;
-  5. OUT/report.md with the score table, the training curve, the guidance schedule and BEV plots.
+  4. OUT/report.md with the score table, the training curve, the guidance schedule and BEV plots.
 """
 
 from __future__ import annotations
@@ -42,7 +42,6 @@ def _log(msg: str) -> None:
 
 def run_demo(out: pathlib.Path, *, logs: int, epochs: int, seed: int, overrides=()) -> pathlib.Path:
   """Runs every step and returns the report's path."""
-  from drivefuture_jax.data.stats import trajectory_stats, write_stats
   from drivefuture_jax.data.synthetic import generate
   from drivefuture_jax.evaluation import evaluate
   from drivefuture_jax.training.compile_cache import enable_compilation_cache
@@ -53,23 +52,16 @@ def run_demo(out: pathlib.Path, *, logs: int, epochs: int, seed: int, overrides=
   enable_compilation_cache()
   t0 = time.perf_counter()
   if not (world / "openscene" / "navsim_logs").is_dir():
-    _log(f"1/5 generating the synthetic world ({logs} logs) in {world}")
+    _log(f"1/4 generating the synthetic world ({logs} logs) in {world}")
     generate(world, num_logs=logs, seed=seed, workers=2)
   os.environ.update(
     OPENSCENE_DATA_ROOT=str(world / "openscene"),
     NUPLAN_MAPS_ROOT=str(world / "maps"),
     NAVSIM_EXP_ROOT=str(world / "exp"),
   )
-  stats_file = out / "traj_stats.json"
-  if not stats_file.exists():
-    _log("2/5 trajectory statistics of synthetic_train")
-    write_stats(trajectory_stats("synthetic_train"), stats_file)
-  config = load_config(
-    ROOT / "configs" / "demo.py",
-    [f"data.traj_stats_file={stats_file}", f"train.epochs={epochs}", *overrides],
-  )
+  config = load_config(ROOT / "configs" / "demo.py", [f"train.epochs={epochs}", *overrides])
   workdir = out / "train"
-  _log(f"3/5 training configs/demo.py for {epochs} epochs in {workdir}")
+  _log(f"2/4 training configs/demo.py for {epochs} epochs in {workdir}")
   train(config, workdir)
   runs = {
     "DriveFuture (PFG)": dict(workdir=workdir, config=None),
@@ -80,7 +72,7 @@ def run_demo(out: pathlib.Path, *, logs: int, epochs: int, seed: int, overrides=
   }
   summaries = {}
   for i, (name, run) in enumerate(runs.items()):
-    _log(f"4/5 evaluating {name} on synthetic_test ({i + 1}/{len(runs)})")
+    _log(f"3/4 evaluating {name} on synthetic_test ({i + 1}/{len(runs)})")
     slug = name.split(" (")[0].replace(", ", "_").replace(" ", "_").lower()
     if "workdir" in run:
       from drivefuture_jax.evaluation import load_config_json
@@ -102,7 +94,7 @@ def run_demo(out: pathlib.Path, *, logs: int, epochs: int, seed: int, overrides=
       summaries[name] = evaluate(
         config, "synthetic_test", out / "eval" / slug, baseline=run["baseline"], num_plots=0
       )
-  _log("5/5 writing the report")
+  _log("4/4 writing the report")
   report = write_report(out, summaries, workdir, config, seconds=time.perf_counter() - t0)
   _log(f"done in {time.perf_counter() - t0:.0f} s: {report}")
   return report

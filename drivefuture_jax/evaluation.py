@@ -17,6 +17,7 @@ so a rerun continues where an interrupted one stopped. Each token's noise comes 
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 import os
@@ -96,7 +97,8 @@ def load_trained_model(
     workdir: a training run (its latest checkpoint), or
     checkpoint: `<workdir>/checkpoints/<step>`.
     config: the run's config; default its saved config.json. A config whose model or diffusion
-      section differs from the run's is refused.
+      section differs from the run's is refused, except for the trajectory statistics: those
+      are the run's (training computed them), whatever `config` says.
     use_ema: take the EMA parameters when the run kept them.
   """
   run, step = resolve_checkpoint(workdir, checkpoint)
@@ -104,6 +106,10 @@ def load_trained_model(
   if config is None:
     config = saved
   else:
+    config = copy.deepcopy(config)
+    with config.unlocked():
+      config.model.traj_mean = tuple(saved.model.traj_mean)
+      config.model.traj_std = tuple(saved.model.traj_std)
     check_config_matches(run, config)
   kwargs = model_kwargs_from_config(config.model)
   abstract_model = nnx.eval_shape(lambda: DriveFuture(**kwargs, rngs=nnx.Rngs(0)))

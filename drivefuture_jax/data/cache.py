@@ -256,6 +256,7 @@ class FeatureCache:
     settings: FeatureSettings | None = None,
   ):
     self.cache_dir = Path(cache_dir)
+    self.split = split
     if not (self.cache_dir / SETTINGS_FILE).is_file():
       raise CacheError(
         f"{self.cache_dir} is not a feature cache (no {SETTINGS_FILE}): build it with "

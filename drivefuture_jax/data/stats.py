@@ -2,9 +2,10 @@
 
 The planner's action is the per-step displacement of the future trajectory,
 delta_k = (x_k - x_{k-1}, y_k - y_{k-1}) with (x_0, y_0) = 0, normalised as
-(delta - mean) / std. `trajectory_stats` computes mean and std over every step of every scene
-of a split (logs only, no images); the command line writes them as JSON that a config names in
-`data.traj_stats_file`:
+(delta - mean) / std. Training computes them from its split's feature cache unless the config's
+`data.traj_stats` names navtrain's ("navtrain") or a file; the run's config.json keeps them, and
+evaluation uses the run's. `trajectory_stats` computes them from a split's logs (no images); the
+command line writes them as JSON for `data.traj_stats`:
 
 ```
 python -m drivefuture_jax.data.stats --split navtrain --out traj_stats.json
@@ -28,6 +29,7 @@ import numpy as np
 
 from drivefuture_jax.data.navsim import NavsimDataError, NavsimPaths
 from drivefuture_jax.data.splits import Split, resolve_split
+from drivefuture_jax.progress import progress_bar
 
 
 class StatsFileError(NavsimDataError):
@@ -174,21 +176,60 @@ def load_stats(path: str | os.PathLike) -> TrajectoryStats:
   return stats
 
 
-def config_trajectory_stats(config: Any) -> tuple[tuple[float, float], tuple[float, float]]:
-  """(mean, std) an entry point should build the model with.
+NAVTRAIN = "navtrain"
+"""`data.traj_stats` value that asks for navtrain's statistics (`NAVTRAIN_STATS`) by name."""
+
+NAVTRAIN_STATS = TrajectoryStats(
+  mean=(2.9502, 0.0607), std=(4.5253, 5.0728), num_scenes=0, split=NAVTRAIN, num_poses=8
+)
+"""navtrain's per-step (dx, dy) statistics, for a model that must match navtrain's."""
+
+
+def stats_from_cache(cache: Any, *, progress: bool = False) -> TrajectoryStats:
+  """Statistics of the trajectories stored in a feature cache (reads no images).
 
   Args:
-    config: a `get_config()` config.
+    cache: a `data.cache.FeatureCache` (its `tokens`, `path(token)`, `split`).
+    progress: show a progress bar.
 
   Returns:
-    The file's statistics when `config.data.traj_stats_file` is set, else `model.traj_mean`
-    and `model.traj_std`.
+    The statistics of the cache's (split's) entries.
   """
-  path = config.data.get("traj_stats_file", "") if "data" in config else ""
-  if path:
-    stats = load_stats(path)
-    return stats.mean, stats.std
-  return tuple(config.model.traj_mean), tuple(config.model.traj_std)
+  if len(cache) == 0:
+    raise NavsimDataError(f"feature cache {cache.cache_dir} holds no entries for trajectory stats")
+  trajectories = []
+  for token in progress_bar(cache.tokens, desc="trajectory stats", disable=not progress):
+    try:
+      with np.load(cache.path(token), allow_pickle=False) as npz:
+        trajectories.append(npz["trajectory"])
+    except (OSError, KeyError, ValueError) as e:
+      raise NavsimDataError(
+        f"feature cache entry {cache.path(token)} has no readable trajectory ({e}): rebuild it "
+        "with `python -m drivefuture_jax.data.cache`"
+      ) from e
+  return stats_from_trajectories(np.stack(trajectories), split=str(cache.split or ""))
+
+
+def resolve_stats(source: str, cache: Any = None, *, progress: bool = False) -> TrajectoryStats:
+  """The statistics a run trains with (design choice 4), from `data.traj_stats`.
+
+  Args:
+    source: "" for the training split's own (computed from `cache`), "navtrain" for navtrain's
+      published numbers, or the path of a `python -m drivefuture_jax.data.stats` file.
+    cache: the training split's feature cache (needed for "").
+    progress: progress bar while computing.
+
+  Returns:
+    The statistics.
+  """
+  source = str(source or "")
+  if source == NAVTRAIN:
+    return NAVTRAIN_STATS
+  if source:
+    return load_stats(source)
+  if cache is None:
+    raise ValueError("data.traj_stats is empty (the training split's own): pass its feature cache")
+  return stats_from_cache(cache, progress=progress)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -6,6 +6,7 @@ SIGTERM/SIGINT, and stops on a non-finite loss before anything corrupt is saved.
 from __future__ import annotations
 
 import contextlib
+import copy
 import dataclasses
 import json
 import logging
@@ -19,6 +20,7 @@ import jax
 import numpy as np
 from flax import nnx
 
+from drivefuture_jax.data.stats import resolve_stats
 from drivefuture_jax.diffusion.schedules import DDPMSchedule
 from drivefuture_jax.losses import loss_config_from_config
 from drivefuture_jax.models.drivefuture import model_from_config
@@ -366,24 +368,26 @@ class _CacheTrainData:
     self._it.close()
 
 
-def apply_trajectory_stats(config) -> None:
-  """Puts `data.traj_stats_file`'s statistics into `model.traj_mean/std` (design choice 4).
-
-  The model section then carries them into the run's config.json, so evaluation normalises
-  exactly as training did.
-  """
-  from drivefuture_jax.data.stats import config_trajectory_stats
-
-  mean, std = config_trajectory_stats(config)
-  config.model.traj_mean = tuple(float(x) for x in mean)
-  config.model.traj_std = tuple(float(x) for x in std)
-
-
 def train(config, workdir, *, progress: bool = True, max_steps: int | None = None) -> TrainResult:
-  """`train.py`: cache-only training of `config` on `config.data.train_split` in `workdir`."""
+  """`train.py`: cache-only training of `config` on `config.data.train_split` in `workdir`.
+
+  The trajectory statistics (`data.traj_stats`: the training split's own by default) go into the
+  model section of a copy of `config`, and so into the run's config.json and its evaluation.
+  """
   mesh_lib.maybe_initialize_distributed()
-  apply_trajectory_stats(config)
+  config = copy.deepcopy(config)
   cache = open_feature_cache(config, config.data.train_split, progress=progress)
+  stats = resolve_stats(config.data.traj_stats, cache, progress=progress)
+  with config.unlocked():
+    config.model.traj_mean = stats.mean
+    config.model.traj_std = stats.std
+  if progress and jax.process_index() == 0:
+    origin = config.data.traj_stats or f"feature cache of {cache.split}, {stats.num_scenes} scenes"
+    print(
+      f"trajectory statistics ({origin}): mean {stats.mean[0]:.4f} {stats.mean[1]:.4f}, "
+      f"std {stats.std[0]:.4f} {stats.std[1]:.4f} m per step",
+      flush=True,
+    )
   holder = {}
 
   def make_data(sharding, global_batch):

@@ -13,7 +13,7 @@ from PIL import Image
 
 from drivefuture_jax.data import cache as C
 from drivefuture_jax.data import features as F
-from drivefuture_jax.data import maps
+from drivefuture_jax.data import maps, stats
 from drivefuture_jax.data.splits import resolve_split
 
 from .conftest_features import TINY_SETTINGS, make_world, world_paths
@@ -208,3 +208,15 @@ def test_command_line(world, tmp_path, monkeypatch, capsys):
   # Without --cache-dir the folder is named after the settings hash under NAVSIM_EXP_ROOT.
   assert C.main([*args, *sizes]) == 0
   assert len(list((tmp_path / "exp" / "training_cache").glob("drivefuture_*/manifest.json"))) == 1
+
+
+def test_trajectory_stats_from_the_cache_equal_those_from_the_logs(world, built):
+  # Training computes its normalisation from the feature cache (no images read); the logs give
+  # the same numbers.
+  cache = C.FeatureCache(built[0], SPLIT, settings=TINY_SETTINGS)
+  from_cache = stats.resolve_stats("", cache)
+  from_logs = stats.trajectory_stats(SPLIT, paths=world_paths(world))
+  assert from_cache.split == SPLIT and from_cache.num_scenes == len(cache)
+  np.testing.assert_allclose(from_cache.mean, from_logs.mean, rtol=1e-6)
+  np.testing.assert_allclose(from_cache.std, from_logs.std, rtol=1e-6)
+  assert stats.resolve_stats("navtrain", cache) == stats.NAVTRAIN_STATS

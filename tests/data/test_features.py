@@ -351,13 +351,13 @@ def test_trajectory_stats_formula_and_file(tmp_path):
   np.testing.assert_allclose(got.std, np.std(steps, axis=0), rtol=1e-10)
   path = stats.write_stats(got, tmp_path / "s.json")
   assert stats.load_stats(path) == got
-  config = load_config(ROOT / "configs" / "demo.py")
-  assert stats.config_trajectory_stats(config) == (
-    tuple(config.model.traj_mean),
-    tuple(config.model.traj_std),
-  )
-  config.data.traj_stats_file = str(path)
-  assert stats.config_trajectory_stats(config) == (got.mean, got.std)
+  assert stats.resolve_stats(str(path)) == got
+  assert stats.resolve_stats("navtrain") == stats.NAVTRAIN_STATS
+  config = load_config(ROOT / "configs" / "navtrain.py")
+  assert stats.NAVTRAIN_STATS.mean == tuple(config.model.traj_mean)
+  assert stats.NAVTRAIN_STATS.std == tuple(config.model.traj_std)
+  with pytest.raises(ValueError, match="feature cache"):
+    stats.resolve_stats("")
   with pytest.raises(stats.StatsFileError, match="does not exist"):
     stats.load_stats(tmp_path / "absent.json")
   (tmp_path / "bad.json").write_text('{"traj_mean": [1]}')

@@ -12,6 +12,8 @@ import jax
 import numpy as np
 import pytest
 
+from drivefuture_jax.data.navsim import NavsimPaths
+from drivefuture_jax.data.stats import NAVTRAIN_STATS, trajectory_stats
 from tests.conftest import ROOT, TINY_TRAIN_OVERRIDES
 
 pytestmark = pytest.mark.slow
@@ -91,6 +93,16 @@ def test_sigterm_saves_and_resume_is_bit_identical(runs):
   assert a.step == b.step == len(full_steps)
   for x, y in zip(jax.tree.leaves(a.params), jax.tree.leaves(b.params), strict=True):
     np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_the_run_normalises_with_its_training_splits_own_statistics(runs):
+  # No data.traj_stats given: train.py computes them from synthetic_train's feature cache, and
+  # the run's config.json (what evaluation builds the model from) holds them, not navtrain's.
+  saved = json.loads((runs["full"] / "config.json").read_text())["model"]
+  want = trajectory_stats("synthetic_train", paths=NavsimPaths.from_env(runs["env"]))
+  np.testing.assert_allclose(saved["traj_mean"], want.mean, rtol=1e-6)
+  np.testing.assert_allclose(saved["traj_std"], want.std, rtol=1e-6)
+  assert tuple(saved["traj_mean"]) != NAVTRAIN_STATS.mean
 
 
 def test_evaluate_writes_every_output(runs):
