@@ -12,6 +12,7 @@ from flax import nnx
 
 from drivefuture_jax.models.backbones import TinyCNN
 from drivefuture_jax.models.bev_encoder import BEVEncoder, BEVSemanticHead, pool_to_grid
+from tests.numpy_params import numpy_params
 
 B, F, V, IMG_H, IMG_W = 2, 2, 2, 16, 32
 D, S, CLASSES = 16, 8, 3
@@ -51,20 +52,9 @@ class EncoderAndHead(nnx.Module):
 
 
 def _build(seed=0, dtype=jnp.float32):
-  """The modules with parameters drawn in numpy (nothing to compile): kernels N(0, 1 / fan_in),
-  norm scales near one, the rest small and nonzero."""
+  """The modules with parameters drawn in numpy (`tests.numpy_params`; He-normal kernels)."""
   make = lambda: EncoderAndHead(rngs=nnx.Rngs(0), dtype=dtype)
-  graphdef, abstract = nnx.split(nnx.eval_shape(make))
-  rng = np.random.default_rng(seed)
-
-  def fill(path, leaf):
-    name = [k.key for k in path if isinstance(k, jax.tree_util.DictKey)][-1]
-    noise = rng.standard_normal(leaf.shape).astype(np.float32)
-    if name == "kernel":
-      return jnp.asarray(noise * np.sqrt(2.0 / np.prod(leaf.shape[:-1])))
-    return jnp.asarray((1.0 if name == "scale" else 0.0) + 0.1 * noise)
-
-  return graphdef, jax.tree_util.tree_map_with_path(fill, abstract)
+  return numpy_params(make, seed=seed, kernel_gain=np.sqrt(2.0))
 
 
 @functools.partial(jax.jit, static_argnums=0)

@@ -12,6 +12,7 @@ import pytest
 from flax import nnx
 
 from drivefuture_jax.models.dit import DiTPlanner
+from tests.numpy_params import numpy_params
 
 B, T, C, D, N, K = 3, 8, 4, 16, 5, 3
 
@@ -29,19 +30,8 @@ def _initialised(**kwargs):
 
 
 def _filled(**kwargs):
-  """The planner with parameters drawn in numpy (nothing to compile): kernels N(0, 1 / fan_in),
-  LayerNorm scales one, everything else small."""
-  graphdef, abstract = nnx.split(nnx.eval_shape(lambda: _planner(**kwargs)))
-  rng = np.random.default_rng(1)
-
-  def fill(path, leaf):
-    name = [k.key for k in path if isinstance(k, jax.tree_util.DictKey)][-1]
-    noise = rng.standard_normal(leaf.shape).astype(np.float32)
-    if name == "kernel":
-      return jnp.asarray(noise / np.sqrt(leaf.shape[0]))
-    return jnp.asarray((1.0 if name == "scale" else 0.0) + 0.02 * noise)
-
-  return graphdef, jax.tree_util.tree_map_with_path(fill, abstract)
+  """The planner with parameters drawn in numpy (`tests.numpy_params`)."""
+  return numpy_params(lambda: _planner(**kwargs), seed=1, scale_noise=0.0, other=0.02)
 
 
 def _with_future_attention(params, scale=0.3):

@@ -12,6 +12,7 @@ import pytest
 from flax import nnx
 
 from drivefuture_jax.models.latent_dynamics import LatentDynamicsPredictor
+from tests.numpy_params import numpy_params
 
 B, N, T, K, D = 2, 5, 4, 3, 16
 
@@ -23,21 +24,8 @@ def _predictor():
 
 
 def _build(seed=0):
-  """The predictor with parameters drawn in numpy (nothing to compile): kernels N(0, 1 / fan_in),
-  LayerNorm scales near one, the rest small and nonzero."""
-  graphdef, abstract = nnx.split(nnx.eval_shape(_predictor))
-  rng = np.random.default_rng(seed)
-
-  def fill(path, leaf):
-    name = [k.key for k in path if isinstance(k, jax.tree_util.DictKey)][-1]
-    noise = rng.standard_normal(leaf.shape).astype(np.float32)
-    if name == "kernel":
-      return jnp.asarray(noise / np.sqrt(leaf.shape[0]))
-    if name == "queries":
-      return jnp.asarray(noise)
-    return jnp.asarray((1.0 if name == "scale" else 0.0) + 0.1 * noise)
-
-  return graphdef, jax.tree_util.tree_map_with_path(fill, abstract)
+  """The predictor with parameters drawn in numpy (`tests.numpy_params`; queries N(0, 1))."""
+  return numpy_params(_predictor, seed=seed, named={"queries": 1.0})
 
 
 def from_scratch(model, z_t, e_tau):

@@ -19,6 +19,7 @@ from drivefuture_jax.models.layers import (
   mixed_matmul,
   sinusoidal_embedding,
 )
+from tests.numpy_params import numpy_params
 
 D, H = 8, 2
 
@@ -95,20 +96,9 @@ def np_sinusoid(t, dim, max_period=10000.0):
 
 
 def _built(make, seed=0):
-  """`make()` with its parameters drawn in numpy: kernels N(0, 1 / fan_in), LayerNorm scales
-  near one, biases and other parameters small and nonzero, so the references check every
-  parameter (and no initialiser has to compile)."""
-  graphdef, abstract = nnx.split(nnx.eval_shape(make))
-  rng = np.random.default_rng(seed)
-
-  def fill(path, leaf):
-    name = [k.key for k in path if isinstance(k, jax.tree_util.DictKey)][-1]
-    noise = rng.standard_normal(leaf.shape).astype(np.float32)
-    if name == "kernel":
-      return jnp.asarray(noise / np.sqrt(np.prod(leaf.shape[:-1])))
-    return jnp.asarray((1.0 if name == "scale" else 0.0) + 0.1 * noise)
-
-  return nnx.merge(graphdef, jax.tree_util.tree_map_with_path(fill, abstract))
+  """`make()` with its parameters drawn in numpy (`tests.numpy_params`), so the references
+  check every parameter (and no initialiser has to compile)."""
+  return nnx.merge(*numpy_params(make, seed=seed))
 
 
 def _jit(fn):

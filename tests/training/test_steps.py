@@ -17,6 +17,7 @@ from drivefuture_jax.models.drivefuture import DriveFuture
 from drivefuture_jax.training.optimizer import make_optimizer
 from drivefuture_jax.training.state import TrainState
 from drivefuture_jax.training.steps import StepConfig, make_train_step
+from tests.numpy_params import numpy_params
 
 HORIZON, IMG, BEV_SIZE, CLASSES = 4, 32, (4, 4), 3
 MODEL_KWARGS = dict(
@@ -47,23 +48,10 @@ FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive
 
 
 def _model(seed=0, **overrides):
-  """Tiny DriveFuture with parameters drawn in numpy (no initialiser to compile): kernels
-  He-normal on fan-in, norm scales one, biases zero, embeddings N(0, 0.02^2)."""
-  graphdef, abstract = nnx.split(
-    nnx.eval_shape(lambda: DriveFuture(**MODEL_KWARGS, **overrides, rngs=nnx.Rngs(0)))
-  )
-  rng = np.random.default_rng(seed)
-
-  def fill(path, leaf):
-    name = [k.key for k in path if isinstance(k, jax.tree_util.DictKey)][-1]
-    if name == "kernel":
-      scale = math.sqrt(1.0 / np.prod(leaf.shape[:-1]))
-      return jnp.asarray(scale * rng.standard_normal(leaf.shape), jnp.float32)
-    if name in ("scale", "bias"):
-      return jnp.full(leaf.shape, 1.0 if name == "scale" else 0.0, jnp.float32)
-    return jnp.asarray(0.02 * rng.standard_normal(leaf.shape), jnp.float32)
-
-  return graphdef, jax.tree_util.tree_map_with_path(fill, abstract)
+  """Tiny DriveFuture with parameters drawn in numpy (`tests.numpy_params`): norm scales one,
+  biases zero, everything else N(0, 0.02^2)."""
+  make = lambda: DriveFuture(**MODEL_KWARGS, **overrides, rngs=nnx.Rngs(0))
+  return numpy_params(make, seed=seed, scale_noise=0.0, other=0.02, named={"bias": 0.0})
 
 
 def _batch(b, seed=0):
