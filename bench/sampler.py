@@ -1,13 +1,21 @@
 """Benchmark of the PFG sampler per scene (world model + DiT, backbone excluded and timed apart).
 
   python bench/sampler.py --config configs/navtrain.py [--scenes 1] [--dtypes float32,bfloat16]
+      [--skip-single-branch] [--skip-backbone] [overrides a.b=value ...]
 
-FLOPs come from XLA's cost analysis of each piece of work, compiled on its own: the step-invariant
-work (scene keys/values, Z_null, Z_kin, run once per scene) and the three kinds of denoising step
-(null + kinematic, null + kinematic + Tweedie, null + Tweedie). XLA counts a `lax.scan` body once,
-so the per-step FLOPs are multiplied by how many steps of each kind the schedule has. The matmul
-peak of this machine is measured in the same run and dtype. Last line (float32):
+FLOPs come from XLA's cost analysis of the sampler's own pieces, each compiled on its own
+(`count_flops`): the step-invariant work (`scene_context`: scene keys/values, Z_null, Z_kin, once
+per scene), the timestep embedding and the branches a step runs (`null_kin_branch`,
+`null_branch`, `tweedie_branch`, or `single_branch` without PFG). XLA counts a `lax.scan` body
+once, so the per-step FLOPs are multiplied by how many steps of each kind the weights give. The
+matmul peak of this machine is measured in the same run and dtype, at the start and after each
+timed run, and the best is used (on a shared machine the load changes within a run). Each branch
+is also timed on its own (ms per call and % of peak): where the time of a step goes. Last line
+(float32):
   sampler: <ms> ms/scene, <GFLOP> GFLOP/scene, <pct>% of matmul peak
+
+Without a world model (`model.use_wm=False`) or with `sampler.use_dspcfg=False` every step runs
+the single branch, and the PFG line counts it so.
 """
 
 from __future__ import annotations
@@ -25,18 +33,23 @@ from flax import nnx
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
 from drivefuture_jax.config_utils import load_config  # noqa: E402
-from drivefuture_jax.diffusion.guidance import progress  # noqa: E402
-from drivefuture_jax.diffusion.sampler import pfg_sample, sampler_config_from_config  # noqa: E402
+from drivefuture_jax.diffusion import sampler as pfg  # noqa: E402
+from drivefuture_jax.diffusion.guidance import StepWeights, step_weights  # noqa: E402
 from drivefuture_jax.diffusion.schedules import DDPMSchedule  # noqa: E402
 from drivefuture_jax.models.drivefuture import model_from_config  # noqa: E402
-from drivefuture_jax.models.trajectory_tokenizer import (  # noqa: E402
-  action_to_trajectory,
-  kinematic_rollout,
-)
+
+
+def compiled(fn, *args):
+  """`jax.jit(fn)` compiled for `args`: callable, with `cost_analysis()`."""
+  return jax.jit(fn).lower(*args).compile()
 
 
 def flops_of(fn, *args) -> float:
-  cost = jax.jit(fn).lower(*args).compile().cost_analysis()
+  return _flops(compiled(fn, *args))
+
+
+def _flops(executable) -> float:
+  cost = executable.cost_analysis()
   if isinstance(cost, list):
     cost = cost[0]
   return float(cost.get("flops", 0.0))
@@ -60,47 +73,108 @@ def matmul_peak(dtype, n: int = 2048) -> float:
   return 2 * n**3 / timed(f, a, a, repeats=5)
 
 
-def step_flops(model, params, graphdef, z_t, motion, sconf):
-  """FLOPs of the step-invariant work and of each kind of denoising step, for B scenes."""
-  b = z_t.shape[0]
-  p = sconf.num_proposals
-  a = jnp.zeros((b, p, model.horizon, 4))
-
-  def invariant(params, z_t, motion):
-    m = nnx.merge(graphdef, params)
-    kin = kinematic_rollout(motion[:, :2], motion[:, 2:], horizon=m.horizon)
-    scene_kv = m.planner.scene_kv(z_t)
-    wm_kv = m.world_model.scene_kv(z_t)
-    e = jnp.concatenate([m.tokenizer.null((b, 1)), m.tokenizer(kin)[:, None]], axis=1)
-    z_two = m.world_model.predict(wm_kv, e)
-    return scene_kv, wm_kv, m.planner.future_kv(z_two)
-
-  scene_kv, wm_kv, nk_kv = jax.jit(invariant)(params, z_t, motion)
-  null_kv = [(k[:, :1], v[:, :1]) for k, v in nk_kv]
-
-  def eps_null_kin(params, a, scene_kv, nk_kv):
-    m = nnx.merge(graphdef, params)
-    e_s = m.planner.time_embedding(jnp.int32(50))
-    return m.planner.predict_noise(jnp.concatenate([a, a], 1), e_s, scene_kv, nk_kv)
-
-  def eps_null(params, a, scene_kv, null_kv):
-    m = nnx.merge(graphdef, params)
-    e_s = m.planner.time_embedding(jnp.int32(50))
-    return m.planner.predict_noise(a, e_s, scene_kv, null_kv)
-
-  def eps_tweedie(params, a, scene_kv, wm_kv):
-    m = nnx.merge(graphdef, params)
-    e_s = m.planner.time_embedding(jnp.int32(50))
-    e_tw = m.tokenizer(action_to_trajectory(a, m.traj_mean, m.traj_std))
-    z_tw = m.world_model.predict(wm_kv, e_tw)
-    return m.planner.predict_noise(a, e_s, scene_kv, m.planner.future_kv(z_tw))
-
+def step_kinds(weights: StepWeights, branches: pfg.Branches) -> dict[str, int]:
+  """How many steps run which branches under `weights` (as `guided_noise` picks them)."""
+  w = pfg.applied_weights(weights, branches)
+  s = weights.num_steps
+  if not branches.pfg:
+    return {"single": s}
+  kin, tw = np.asarray(w.w_kin) > 0, np.asarray(w.w_tw) > 0
   return {
-    "invariant": flops_of(invariant, params, z_t, motion),
-    "null_kin": flops_of(eps_null_kin, params, a, scene_kv, nk_kv),
-    "null": flops_of(eps_null, params, a, scene_kv, null_kv),
-    "tweedie": flops_of(eps_tweedie, params, a, scene_kv, wm_kv),
+    "null+kin": int(np.sum(kin & ~tw)),
+    "null+kin+tweedie": int(np.sum(kin & tw)),
+    "null+tweedie": int(np.sum(~kin & tw)),
+    "null": int(np.sum(~kin & ~tw)),
   }
+
+
+def branch_fns(graphdef, schedule: DDPMSchedule, branches: pfg.Branches) -> dict:
+  """The branches a step of this config runs, as `fn(params, ctx, a_s, e_s, t) -> eps`."""
+  pieces = {
+    "single": lambda m, ctx, a, e, t: pfg.single_branch(m, ctx, a, e, kinematic=branches.kinematic),
+    "null": lambda m, ctx, a, e, t: pfg.null_branch(m, ctx, a, e),
+    "null+kin": lambda m, ctx, a, e, t: pfg.null_kin_branch(m, ctx, a, e),
+    # eps_null's values do not change the work: a_s stands in for it
+    "tweedie": lambda m, ctx, a, e, t: pfg.tweedie_branch(m, ctx, a, e, a, t, schedule=schedule),
+  }
+  if not branches.pfg:
+    names = ["single"]
+  else:
+    names = ["null", "tweedie"] + (["null+kin"] if branches.kinematic else [])
+
+  def bind(piece):
+    return lambda params, *args: piece(nnx.merge(graphdef, params), *args)
+
+  return {name: bind(pieces[name]) for name in names}
+
+
+def count_flops(
+  graphdef,
+  params,
+  z_t,
+  motion,
+  sconf: pfg.SamplerConfig,
+  *,
+  schedule: DDPMSchedule,
+  weights: StepWeights | None = None,
+  time_branches: bool = False,
+) -> dict:
+  """FLOPs of a sampler run on B scenes, from the sampler's own pieces.
+
+  Args:
+    graphdef, params: `nnx.split(model)`.
+    z_t: scene latents (B, N, D); motion: ego motion (B, 4).
+    sconf: the sampler settings.
+    schedule: the DDPM schedule.
+    weights: the per-step weights (default: `sconf.guidance` at `sconf.num_steps`).
+    time_branches: also time each piece (best of 3 calls, seconds, under "seconds").
+
+  Returns:
+    dict: total, invariant (once per run), embedding (per step), per_step (FLOPs of each
+    branch per call), kinds (steps per kind, `step_kinds`), seconds (per piece, when timed).
+  """
+  model = nnx.merge(graphdef, params)
+  branches = pfg.branches_of(model, sconf)
+  weights = step_weights(sconf.guidance, sconf.num_steps) if weights is None else weights
+  a_s = jnp.zeros((z_t.shape[0], sconf.num_proposals, model.horizon, 4))
+  t = jnp.int32(schedule.num_train_timesteps // 2)
+
+  def context(params, z_t, motion):
+    return pfg.scene_context(nnx.merge(graphdef, params), z_t, motion)
+
+  def embedding(params, t):
+    return nnx.merge(graphdef, params).planner.time_embedding(t)
+
+  context_fn = compiled(context, params, z_t, motion)
+  embedding_fn = compiled(embedding, params, t)
+  ctx, e_s = context_fn(params, z_t, motion), embedding_fn(params, t)
+  fns = {
+    name: compiled(fn, params, ctx, a_s, e_s, t)
+    for name, fn in branch_fns(graphdef, schedule, branches).items()
+  }
+  per_step = {name: _flops(fn) for name, fn in fns.items()}
+  invariant, emb = _flops(context_fn), _flops(embedding_fn)
+  kinds = step_kinds(weights, branches)
+  if branches.pfg:
+    nk, null, tw = per_step.get("null+kin", 0.0), per_step["null"], per_step["tweedie"]
+    steps = (
+      kinds["null+kin"] * nk
+      + kinds["null+kin+tweedie"] * (nk + tw)
+      + kinds["null+tweedie"] * (null + tw)
+      + kinds["null"] * null
+    )
+  else:
+    steps = kinds["single"] * per_step["single"]
+  out = dict(
+    total=invariant + weights.num_steps * emb + steps,
+    invariant=invariant,
+    embedding=emb,
+    per_step=per_step,
+    kinds=kinds,
+  )
+  if time_branches:
+    out["seconds"] = {name: timed(fn, params, ctx, a_s, e_s, t) for name, fn in fns.items()}
+  return out
 
 
 def run(config_path: str, overrides, scenes: int, dtype: str, single_branch: bool = False):
@@ -110,71 +184,46 @@ def run(config_path: str, overrides, scenes: int, dtype: str, single_branch: boo
   config = load_config(config_path, ov)
   model = model_from_config(config.model)
   graphdef, params = nnx.split(model)
-  sconf = sampler_config_from_config(config)
+  sconf = pfg.sampler_config_from_config(config)
   schedule = DDPMSchedule(num_train_timesteps=config.diffusion.num_train_timesteps)
   m = config.model
   n_tokens = m.bev_grid[0] * m.bev_grid[1] + 1
   z_t = jax.random.normal(jax.random.key(0), (scenes, n_tokens, m.d_model))
   motion = jnp.tile(jnp.array([[8.0, 0.0, 0.3, 0.0]]), (scenes, 1))
   keys = jax.random.split(jax.random.key(1), scenes)
+  weights = step_weights(sconf.guidance, sconf.num_steps)
 
-  sample = jax.jit(
-    lambda p, z, mo, k: (
-      pfg_sample(nnx.merge(graphdef, p), z, mo, k, schedule=schedule, config=sconf).proposals
-    )
-  )
+  def sample_fn(p, z, mo, k, w):
+    model = nnx.merge(graphdef, p)
+    return pfg.pfg_sample(model, z, mo, k, w, schedule=schedule, config=sconf).proposals
+
+  sample = jax.jit(sample_fn)
   t0 = time.perf_counter()
-  jax.block_until_ready(sample(params, z_t, motion, keys))
+  jax.block_until_ready(sample(params, z_t, motion, keys, weights))
   compile_s = time.perf_counter() - t0
-  seconds = timed(sample, params, z_t, motion, keys, repeats=2)
-
-  r = np.asarray(progress(sconf.num_steps))
-  if single_branch:
-    a = jnp.zeros((scenes, sconf.num_proposals, m.horizon, 4))
-
-    def eps_plain(params, a, z_t):
-      mm = nnx.merge(graphdef, params)
-      e_s = mm.planner.time_embedding(jnp.int32(50))
-      return mm.planner.predict_noise(a, e_s, mm.planner.scene_kv(z_t), None)
-
-    per_step = flops_of(eps_plain, params, a, z_t)
-    invariant = 0.0
-    total = per_step * sconf.num_steps
-    kinds = {"plain": sconf.num_steps}
-  else:
-    f = step_flops(model, params, graphdef, z_t, motion, sconf)
-    g = sconf.guidance
-    use_kin = sconf.use_kinematic_extrap
-    w_kin = np.asarray(g.w_kin(r)) > 0 if use_kin else np.zeros_like(r, bool)
-    w_tw = np.asarray(g.w_tw(r)) > 0
-    kinds = {
-      "null+kin": int(np.sum(w_kin & ~w_tw)),
-      "null+kin+tweedie": int(np.sum(w_kin & w_tw)),
-      "null+tweedie": int(np.sum(~w_kin & w_tw)),
-      "null": int(np.sum(~w_kin & ~w_tw)),
-    }
-    invariant = f["invariant"]
-    total = (
-      invariant
-      + kinds["null+kin"] * f["null_kin"]
-      + kinds["null+kin+tweedie"] * (f["null_kin"] + f["tweedie"])
-      + kinds["null+tweedie"] * (f["null"] + f["tweedie"])
-      + kinds["null"] * f["null"]
-    )
-    print(
-      f"  per-step GFLOP (all scenes): null {f['null'] / 1e9:.3f}, null+kin "
-      f"{f['null_kin'] / 1e9:.3f}, tweedie branch {f['tweedie'] / 1e9:.3f}"
-    )
+  seconds = timed(sample, params, z_t, motion, keys, weights, repeats=2)
+  flops = count_flops(
+    graphdef, params, z_t, motion, sconf, schedule=schedule, weights=weights, time_branches=True
+  )
   return dict(
     seconds=seconds,
     compile_s=compile_s,
-    flops=total,
-    invariant=invariant,
-    kinds=kinds,
+    flops=flops["total"],
+    counts=flops,
     proposals=sconf.num_proposals,
     steps=sconf.num_steps,
     scenes=scenes,
   )
+
+
+def _print_pieces(res, peak: float) -> None:
+  c = res["counts"]
+  pieces = ", ".join(
+    f"{name} {f / 1e9:.3f} GFLOP in {1e3 * c['seconds'][name]:.1f} ms "
+    f"({100 * f / c['seconds'][name] / peak:.0f}%)"
+    for name, f in c["per_step"].items()
+  )
+  print(f"  per call (all scenes): {pieces}")
 
 
 def main():
@@ -187,49 +236,61 @@ def main():
   ap.add_argument("overrides", nargs="*", help="config overrides a.b=value")
   args = ap.parse_args()
   print(f"devices: {jax.devices()}")
-  peaks = {d: matmul_peak(getattr(jnp, d)) for d in args.dtypes.split(",")}
-  for d, p in peaks.items():
-    print(f"matmul peak {d} (f32 accumulation): {p / 1e9:.1f} GFLOP/s")
+  dtypes = args.dtypes.split(",")
+  peaks = {d: matmul_peak(getattr(jnp, d)) for d in {*dtypes, "float32"}}
+
+  def remeasure(d):
+    # a shared machine's load changes within a run: the best peak seen is the machine's
+    peaks[d] = max(peaks[d], matmul_peak(getattr(jnp, d)))
 
   results = {}
-  for d in args.dtypes.split(","):
-    res = run(args.config, args.overrides, args.scenes, d)
-    results[d] = res
-    ms = 1e3 * res["seconds"] / res["scenes"]
-    gflop = res["flops"] / 1e9 / res["scenes"]
-    pct = 100 * res["flops"] / res["seconds"] / peaks[d]
-    print(
-      f"PFG {d}: {ms:.1f} ms/scene ({res['proposals']} proposals, {res['steps']} steps, "
-      f"steps by kind {res['kinds']}), {gflop:.2f} GFLOP/scene, {pct:.1f}% of {d} peak, "
-      f"step-invariant work {res['invariant'] / 1e9 / res['scenes']:.4f} GFLOP/scene "
-      f"(once per scene), compile {res['compile_s']:.1f} s"
-    )
-
+  for d in dtypes:
+    results[d] = run(args.config, args.overrides, args.scenes, d)
+    remeasure(d)
+  single = None
   if not args.skip_single_branch:
-    res = run(args.config, args.overrides, args.scenes, "float32", single_branch=True)
-    ms = 1e3 * res["seconds"] / res["scenes"]
-    pct = 100 * res["flops"] / res["seconds"] / peaks.get("float32", matmul_peak(jnp.float32))
-    print(
-      f"single-branch DDPM (use_wm=False, use_dspcfg=False) float32: {ms:.1f} ms/scene, "
-      f"{res['flops'] / 1e9 / res['scenes']:.2f} GFLOP/scene, {pct:.1f}% of peak"
-    )
-
+    single = run(args.config, args.overrides, args.scenes, "float32", single_branch=True)
+    remeasure("float32")
+  encoder = None
   if not args.skip_backbone:
     config = load_config(args.config, args.overrides)
-    model = model_from_config(config.model)
-    graphdef, params = nnx.split(model)
+    graphdef, params = nnx.split(model_from_config(config.model))
     m = config.model
     images = jnp.zeros((1, m.num_frames, m.num_views, *m.image_size, 3), jnp.uint8)
     status = jnp.zeros((1, 8))
-    enc = jax.jit(lambda p, i, s: nnx.merge(graphdef, p).encode(i, s)[0])
-    secs = timed(enc, params, images, status, repeats=1)
-    gf = flops_of(lambda p, i, s: nnx.merge(graphdef, p).encode(i, s)[0], params, images, status)
+    enc = lambda p, i, s: nnx.merge(graphdef, p).encode(i, s)[0]
+    encoder = (m, timed(jax.jit(enc), params, images, status, repeats=1))
+    encoder += (flops_of(enc, params, images, status),)
+    remeasure("float32")
+
+  for d, p in peaks.items():
+    print(f"matmul peak {d} (f32 accumulation, best over the run): {p / 1e9:.1f} GFLOP/s")
+  for d, res in results.items():
+    ms = 1e3 * res["seconds"] / res["scenes"]
+    gflop = res["flops"] / 1e9 / res["scenes"]
+    pct = 100 * res["flops"] / res["seconds"] / peaks[d]
+    _print_pieces(res, peaks[d])
+    print(
+      f"PFG {d}: {ms:.1f} ms/scene ({res['proposals']} proposals, {res['steps']} steps, "
+      f"steps by kind {res['counts']['kinds']}), {gflop:.2f} GFLOP/scene, {pct:.1f}% of {d} "
+      f"peak, step-invariant work {res['counts']['invariant'] / 1e9 / res['scenes']:.4f} "
+      f"GFLOP/scene (once per scene), compile {res['compile_s']:.1f} s"
+    )
+  if single is not None:
+    ms = 1e3 * single["seconds"] / single["scenes"]
+    pct = 100 * single["flops"] / single["seconds"] / peaks["float32"]
+    _print_pieces(single, peaks["float32"])
+    print(
+      f"single-branch DDPM (use_wm=False, use_dspcfg=False) float32: {ms:.1f} ms/scene, "
+      f"{single['flops'] / 1e9 / single['scenes']:.2f} GFLOP/scene, {pct:.1f}% of peak"
+    )
+  if encoder is not None:
+    m, secs, gf = encoder
     print(
       f"encoder ({m.backbone}, {m.num_frames} frames x {m.num_views} views at {m.image_size}): "
       f"{1e3 * secs:.0f} ms/scene, {gf / 1e9:.1f} GFLOP/scene, "
-      f"{100 * gf / secs / peaks.get('float32', 1.0):.1f}% of float32 peak"
+      f"{100 * gf / secs / peaks['float32']:.1f}% of float32 peak"
     )
-
   f32 = results.get("float32")
   if f32:
     ms = 1e3 * f32["seconds"] / f32["scenes"]

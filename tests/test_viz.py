@@ -7,6 +7,7 @@ lines; the camera projection is checked against the synthetic renderer's ray cas
 
 import io
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -17,7 +18,12 @@ from matplotlib.figure import Figure
 from drivefuture_jax.data.features import FeatureSettings, compute_features
 from drivefuture_jax.data.maps import get_map
 from drivefuture_jax.diffusion.guidance import PFGSchedule, progress
-from drivefuture_jax.diffusion.sampler import SamplerConfig, SamplerOutput, make_sample_fn
+from drivefuture_jax.diffusion.sampler import (
+  SamplerConfig,
+  SamplerOutput,
+  SamplerTrace,
+  make_sample_fn,
+)
 from drivefuture_jax.metrics.pdm.toy_scene import constant_velocity_poses
 from drivefuture_jax.models.drivefuture import model_from_config
 from drivefuture_jax.training.checkpointing import (
@@ -269,8 +275,8 @@ def test_sample_with_schedule_matches_the_sampler(planner):
   )
   np.testing.assert_allclose(out.proposals, reference.proposals, atol=1e-4)
   np.testing.assert_array_equal(out.selected_index, reference.selected_index)
-  for a, b in zip(out.trace, reference.trace, strict=True):
-    np.testing.assert_allclose(a, np.asarray(b), atol=1e-4)
+  assert isinstance(out.trace, SamplerTrace)
+  chex.assert_trees_all_close(out.trace, jax.tree.map(np.asarray, reference.trace), atol=1e-4)
   off = explore.sample_with_schedule(
     planner,
     batch,
@@ -281,7 +287,7 @@ def test_sample_with_schedule_matches_the_sampler(planner):
     seed=1,
   )
   assert not np.allclose(off.proposals, out.proposals, atol=1e-3)
-  np.testing.assert_array_equal(off.trace[1], 0.0)
+  np.testing.assert_array_equal(off.trace.w_kin, 0.0)
   assert len(planner._samplers) == 1  # one compiled sampler for both schedules
 
   fig = plots.plot_denoising_trace(
@@ -381,10 +387,3 @@ def test_settings_from_environment():
     explore.ExploreSettings.from_env({"DRIVEFUTURE_NUM_STEPS": "many"})
   with pytest.raises(ValueError, match="num_scenes"):
     explore.ExploreSettings(num_scenes=0)
-
-
-def test_step_weights_check_the_number_of_steps():
-  w = explore.StepWeights.from_schedule(PFGSchedule(), 4)
-  np.testing.assert_allclose(w.w_kin(progress(4)), PFGSchedule().w_kin(progress(4)))
-  with pytest.raises(ValueError, match="steps"):
-    w.w_tw(jnp.zeros(5))

@@ -8,9 +8,9 @@ The notebook (notebooks/guidance_schedules.ipynb) only calls these and the plots
 * `prepare_world`: the synthetic world (found, or generated) and the data-root variables.
 * `load_planner`: the demo checkpoint when the workdir holds one (`load_trained_model`), else a
   short training run or a freshly initialised model; `Planner.source` says which.
-* `sample_with_schedule`: PFG sampling under any weight schedule. The schedule's numbers enter
-  the jitted sampler as per-step weight arrays (`StepWeights`), so a sweep over w_kin max,
-  w_tw max, rho and nu compiles the sampler once.
+* `sample_with_schedule`: PFG sampling under any weight schedule. The schedule enters the
+  jitted sampler as per-step weight arrays (`step_weights` -> `StepWeights`), so a sweep over
+  w_kin max, w_tw max, rho and nu compiles the sampler once.
 * `guidance_settings`, `schedule_sweep`: named schedules (default PFG, guidance off, kinematic
   only, Tweedie only; one-parameter sweeps).
 * `metric_caches`, `score_proposals`, `summarize_scores`, `format_table`: PDM scores (EPDMS by
@@ -26,7 +26,7 @@ import os
 import pathlib
 import tempfile
 from collections.abc import Mapping, Sequence
-from typing import Any, NamedTuple
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -34,12 +34,13 @@ import ml_collections
 import numpy as np
 from flax import nnx
 
-from drivefuture_jax.diffusion.guidance import PFGSchedule, progress
+from drivefuture_jax.diffusion.guidance import PFGSchedule, step_weights
 from drivefuture_jax.diffusion.sampler import (
   SamplerConfig,
   SamplerOutput,
-  pfg_sample,
+  make_sample_fn,
   sampler_config_from_config,
+  stepper_from_name,
 )
 from drivefuture_jax.diffusion.schedules import DDPMSchedule
 from drivefuture_jax.training.loop import diffusion_schedule_from_config
@@ -174,32 +175,6 @@ def prepare_world(settings: ExploreSettings, *, image_size: tuple[int, int] = (2
 # Planner
 
 
-class StepWeights(NamedTuple):
-  """A PFG weight schedule tabulated at the sampler's steps: w_kin (S,) and w_tw (S,).
-
-  Follows the guidance protocol the sampler calls (`w_kin(r)`, `w_tw(r)`) with arrays that can
-  be traced, so that one jitted sampler serves every schedule of the same S.
-  """
-
-  kin: Array
-  tw: Array
-
-  @classmethod
-  def from_schedule(cls, schedule: PFGSchedule, num_steps: int) -> StepWeights:
-    r = progress(num_steps)
-    return cls(jnp.asarray(schedule.w_kin(r)), jnp.asarray(schedule.w_tw(r)))
-
-  def w_kin(self, r: Array) -> Array:
-    if jnp.shape(r) != jnp.shape(self.kin):
-      raise ValueError(f"weights for {jnp.shape(self.kin)} steps, progress {jnp.shape(r)}")
-    return self.kin
-
-  def w_tw(self, r: Array) -> Array:
-    if jnp.shape(r) != jnp.shape(self.tw):
-      raise ValueError(f"weights for {jnp.shape(self.tw)} steps, progress {jnp.shape(r)}")
-    return self.tw
-
-
 @dataclasses.dataclass
 class Planner:
   """A DriveFuture model to sample from.
@@ -241,25 +216,17 @@ class Planner:
     return tuple(self.config.model.traj_std)
 
   def sampler(self, num_proposals: int, num_steps: int, method: str):
-    """Jitted `(params, images, status, ego_motion, keys, w_kin, w_tw) -> SamplerOutput`."""
+    """`make_sample_fn`'s `(params, images, status, ego_motion, keys, weights) -> SamplerOutput`
+    with the trace, one per (P, S, method): every schedule reuses its compiled program."""
     key = (num_proposals, num_steps, method)
     if key not in self._samplers:
-      graphdef, diffusion = self.graphdef, self.diffusion
-
-      @jax.jit
-      def run(params, images, status, ego_motion, keys, w_kin, w_tw):
-        model = nnx.merge(graphdef, params)
-        z_t, _ = model.encode(images, status)
-        config = SamplerConfig(
-          num_proposals=num_proposals,
-          num_steps=num_steps,
-          method=method,
-          guidance=StepWeights(w_kin, w_tw),
-          trace=True,
-        )
-        return pfg_sample(model, z_t, ego_motion, keys, schedule=diffusion, config=config)
-
-      self._samplers[key] = run
+      config = SamplerConfig(
+        num_proposals=num_proposals,
+        num_steps=num_steps,
+        stepper=stepper_from_name(method),
+        trace=True,
+      )
+      self._samplers[key] = make_sample_fn(self.graphdef, schedule=self.diffusion, config=config)
     return self._samplers[key]
 
 
@@ -422,8 +389,8 @@ def sample_with_schedule(
 
   Returns:
     `SamplerOutput` as numpy arrays: proposals (B, P, T, 3), selected (B, T, 3),
-    selected_index (B,), actions (B, P, T, C) and trace (actions (S, B, P, T, C), w_kin (S,),
-    w_tw (S,), x0 (S, B, P, T, C)).
+    selected_index (B,), actions (B, P, T, C) and trace (`SamplerTrace`: actions and x0
+    (S, B, P, T, C), w_kin and w_tw (S,)).
   """
   s = planner.config.sampler
   schedule = planner.schedule if schedule is None else schedule
@@ -432,7 +399,7 @@ def sample_with_schedule(
   num_proposals = s.num_proposals if num_proposals is None else num_proposals
   num_steps = s.num_steps if num_steps is None else num_steps
   method = s.method if method is None else method
-  weights = StepWeights.from_schedule(schedule, num_steps)
+  weights = step_weights(schedule, num_steps)
   run = planner.sampler(num_proposals, num_steps, method)
   b = np.asarray(batch["images"]).shape[0]
   keys = jax.random.split(jax.random.key(seed), b)
@@ -442,8 +409,7 @@ def sample_with_schedule(
     jnp.asarray(batch["status"], jnp.float32),
     jnp.asarray(batch["ego_motion"], jnp.float32),
     keys,
-    weights.kin,
-    weights.tw,
+    weights,
   )
   return jax.tree.map(np.asarray, out)
 

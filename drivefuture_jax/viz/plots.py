@@ -703,8 +703,9 @@ def plot_denoising_trace(
   hand-over from the kinematic to the Tweedie source reads across the panels.
 
   Args:
-    trace: `SamplerOutput.trace` of a sampler run with `trace=True`: (actions (S, B, P, T, C)
-      after each step, w_kin (S,), w_tw (S,), x0 (S, B, P, T, C) Tweedie estimates per step).
+    trace: `SamplerOutput.trace` of a sampler run with `trace=True`, a `SamplerTrace`: actions
+      (S, B, P, T, C) after each step, x0 (S, B, P, T, C) Tweedie estimates per step, w_kin and
+      w_tw (S,).
     traj_mean, traj_std: the action normalisation (`model.traj_mean`, `model.traj_std`).
     steps: loop indices to show (default `default_trace_steps(S, num_panels)`).
     scene_index: which of the B scenes.
@@ -719,7 +720,7 @@ def plot_denoising_trace(
   """
   from drivefuture_jax.models.trajectory_tokenizer import action_to_trajectory
 
-  actions, w_kin, w_tw, x0 = trace
+  actions, w_kin, w_tw, x0 = trace.actions, trace.w_kin, trace.w_tw, trace.x0
   if source not in ("x0", "sample"):
     raise ValueError(f"source must be 'x0' or 'sample', got {source!r}")
   w_kin, w_tw = np.asarray(w_kin, np.float64), np.asarray(w_tw, np.float64)

@@ -1,11 +1,14 @@
-"""PFG weight envelopes against an independent numpy version of the paper's equations."""
+"""PFG weight envelopes against an independent numpy version of the paper's equations, and their
+tabulation at the sampler's steps."""
 
 import math
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from drivefuture_jax.diffusion.guidance import PFGSchedule, progress
+from drivefuture_jax.diffusion.guidance import PFGSchedule, StepWeights, progress, step_weights
 
 
 def np_w_kin(r, w_max=1.5, rho=0.7):
@@ -45,3 +48,32 @@ def test_progress_design_choice_2():
 def test_bad_schedule_rejected(kwargs):
   with pytest.raises(ValueError):
     PFGSchedule(**kwargs)
+
+
+def test_step_weights_tabulate_the_schedule():
+  s = PFGSchedule(w_kin_max=0.8, rho=0.35, w_tw_max=4.0, nu=0.6)
+  w = step_weights(s, 7)
+  assert w.num_steps == 7 and w.w_kin.dtype == np.float32
+  r = np.arange(7) / 6
+  np.testing.assert_allclose(w.w_kin, [np_w_kin(x, 0.8, 0.35) for x in r], atol=1e-6)
+  np.testing.assert_allclose(w.w_tw, [np_w_tw(x, 4.0, 0.6) for x in r], atol=1e-6)
+  assert step_weights(s, 1).w_kin.shape == (1,)
+
+
+def test_step_weights_are_concrete_under_a_trace():
+  seen = []
+  jax.jit(lambda x: seen.append(step_weights(PFGSchedule(), 5)) or x)(0.0)
+  (w,) = seen
+  assert not isinstance(w.w_kin, jax.core.Tracer)
+  np.testing.assert_allclose(w.w_kin, step_weights(PFGSchedule(), 5).w_kin)
+
+
+def test_step_weights_check_shapes():
+  w = step_weights(PFGSchedule(), 4)
+  assert w.validate(4) is w
+  with pytest.raises(ValueError, match="4 steps"):
+    w.validate(5)
+  with pytest.raises(ValueError, match=r"\(S,\)"):
+    StepWeights(w_kin=jnp.zeros(4), w_tw=jnp.zeros(3)).validate()
+  with pytest.raises(ValueError, match="num_steps"):
+    step_weights(PFGSchedule(), 0)
