@@ -16,8 +16,15 @@ from typing import IO, Any
 from tqdm.auto import tqdm
 
 
+def _in_notebook() -> bool:
+  """Running inside a Jupyter kernel (not merely with ipykernel imported)."""
+  ipython = sys.modules.get("IPython")
+  shell = getattr(ipython, "get_ipython", lambda: None)() if ipython else None
+  return type(shell).__name__ == "ZMQInteractiveShell"
+
+
 def _interactive(file: IO) -> bool:
-  if "ipykernel" in sys.modules:  # a notebook: tqdm.auto draws a widget
+  if _in_notebook():  # tqdm.auto draws a widget there
     return True
   isatty = getattr(file, "isatty", None)
   return bool(isatty and isatty())

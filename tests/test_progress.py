@@ -1,6 +1,8 @@
 """Progress bars: live on a terminal, a plain line every few percent in a log file."""
 
 import io
+import sys
+import types
 
 import pytest
 from tqdm.auto import tqdm
@@ -48,6 +50,12 @@ def test_a_resumed_run_counts_from_where_it_was_and_unknown_totals_double():
     bar.update(1)
   bar.close()
   assert [line.split()[0] for line in out.getvalue().splitlines()] == ["1", "2", "4", "8", "10"]
+
+
+def test_an_imported_ipykernel_is_not_a_notebook(monkeypatch):
+  # Tools such as nbclient import ipykernel without running in a kernel.
+  monkeypatch.setitem(sys.modules, "ipykernel", types.ModuleType("ipykernel"))
+  assert isinstance(progress_bar(total=3, file=io.StringIO()), LineProgress)
 
 
 def test_a_terminal_gets_the_live_bar_and_disable_is_silent():
