@@ -24,7 +24,7 @@ import sys
 from pathlib import Path
 
 from drivefuture_jax.data.navsim import NavsimDataError
-from drivefuture_jax.metrics.pdm import evaluate
+from drivefuture_jax.metrics.pdm import split_scoring
 
 ROOT = pathlib.Path(__file__).resolve().parent
 
@@ -34,7 +34,7 @@ def build_parser() -> argparse.ArgumentParser:
   parser = argparse.ArgumentParser(
     prog="evaluate.py", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
   )
-  evaluate.add_scoring_arguments(parser)
+  split_scoring.add_scoring_arguments(parser)
   parser.set_defaults(output=None)
   for action in parser._actions:
     if action.dest == "output":
@@ -43,7 +43,7 @@ def build_parser() -> argparse.ArgumentParser:
   source.add_argument("--predictions", type=Path, help="JSON or submission pickle to score")
   source.add_argument("--workdir", type=Path, help="training run: its latest checkpoint")
   source.add_argument("--checkpoint", type=Path, help="<workdir>/checkpoints/<step>")
-  from drivefuture_jax.evaluation import BASELINES
+  from drivefuture_jax.runs.evaluation import BASELINES
 
   source.add_argument("--baseline", choices=BASELINES, help="a baseline planner instead")
   model = parser.add_argument_group("model and baselines")
@@ -54,8 +54,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _config(args, overrides):
-  from drivefuture_jax.config_utils import apply_override, load_config
-  from drivefuture_jax.evaluation import load_config_json, resolve_checkpoint
+  from drivefuture_jax.runs.configs import apply_override, load_config
+  from drivefuture_jax.runs.evaluation import load_config_json, resolve_checkpoint
 
   if args.config is not None:
     config = load_config(args.config)
@@ -93,7 +93,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.predictions is not None:
       if args.output is None:
         parser.error("--predictions needs --output DIR")
-      summary = evaluate.run_from_predictions(args)
+      summary = split_scoring.run_from_predictions(args)
     else:
       summary = _run_planner(args, overrides)
   except (NavsimDataError, CheckpointError, ValueError) as e:
@@ -106,15 +106,15 @@ def main(argv: list[str] | None = None) -> int:
     shown["output"] = str(pathlib.Path(summary["outputs"]["scores"]).parent)
   print(json.dumps(shown, indent=2))
   # Repeated under the summary: the warnings printed at the start may have scrolled away.
-  for line in evaluate.coverage_warnings(summary, args.predictions):
+  for line in split_scoring.coverage_warnings(summary, args.predictions):
     print(line, file=sys.stderr)
   return 0
 
 
 def _run_planner(args, overrides) -> dict:
   from drivefuture_jax.data.navsim import NavsimPaths
-  from drivefuture_jax.evaluation import evaluate as evaluate_planner
-  from drivefuture_jax.evaluation import resolve_checkpoint
+  from drivefuture_jax.runs.evaluation import evaluate as evaluate_planner
+  from drivefuture_jax.runs.evaluation import resolve_checkpoint
   from drivefuture_jax.metrics.pdm.caching import default_workers
 
   config = _config(args, overrides)

@@ -25,7 +25,7 @@ import numpy as np
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from drivefuture_jax.config_utils import load_config  # noqa: E402
+from drivefuture_jax.runs.configs import load_config  # noqa: E402
 from drivefuture_jax.data import cache as feature_cache  # noqa: E402
 from drivefuture_jax.data import pipeline  # noqa: E402
 from drivefuture_jax.data.features import FeatureSettings  # noqa: E402
@@ -55,7 +55,7 @@ def train_step_rate(config, batch_size: int, steps: int) -> float:
   from flax import nnx
 
   from drivefuture_jax.diffusion.schedules import DDPMSchedule
-  from drivefuture_jax.losses import Batch, drivefuture_loss, loss_config_from_config
+  from drivefuture_jax.training.loss import Batch, drivefuture_loss, loss_config_from_config
   from drivefuture_jax.models.drivefuture import model_from_config
 
   m = config.model

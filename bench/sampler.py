@@ -32,7 +32,7 @@ from flax import nnx
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
-from drivefuture_jax.config_utils import load_config  # noqa: E402
+from drivefuture_jax.runs.configs import load_config  # noqa: E402
 from drivefuture_jax.diffusion import sampler as pfg  # noqa: E402
 from drivefuture_jax.diffusion.guidance import StepWeights, step_weights  # noqa: E402
 from drivefuture_jax.diffusion.schedules import DDPMSchedule  # noqa: E402

@@ -6,4 +6,4 @@ cd "$(dirname "$0")/.."
 [ -x .venv/bin/python ] || python3 -m venv .venv
 .venv/bin/pip install -q -U pip
 .venv/bin/pip install -q -e ".[dev]"
-.venv/bin/python -m drivefuture_jax.demo --out runs/demo "$@"
+.venv/bin/python -m drivefuture_jax.runs.demo --out runs/demo "$@"

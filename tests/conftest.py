@@ -8,8 +8,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from drivefuture_jax.config_utils import load_config
-from drivefuture_jax.losses import Batch
+from drivefuture_jax.runs.configs import load_config
+from drivefuture_jax.training.loss import Batch
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 

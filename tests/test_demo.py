@@ -2,7 +2,7 @@
 
 import json
 
-from drivefuture_jax.demo import COLUMNS, write_report
+from drivefuture_jax.runs.demo import COLUMNS, write_report
 from tests.conftest import tiny_config
 
 

@@ -26,6 +26,7 @@ from drivefuture_jax.diffusion.sampler import (
 )
 from drivefuture_jax.metrics.pdm.toy_scene import constant_velocity_poses
 from drivefuture_jax.models.drivefuture import model_from_config
+from drivefuture_jax.runs import explore
 from drivefuture_jax.training.checkpointing import (
   Checkpointer,
   CheckpointError,
@@ -33,7 +34,7 @@ from drivefuture_jax.training.checkpointing import (
 )
 from drivefuture_jax.training.optimizer import make_optimizer
 from drivefuture_jax.training.state import TrainState
-from drivefuture_jax.viz import explore, plots
+from drivefuture_jax.viz import plots
 
 from .conftest import random_batch, tiny_config
 from .data.conftest_features import make_world, world_paths

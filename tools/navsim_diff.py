@@ -387,7 +387,7 @@ def ours(world: Path, split: str, version: str, human_filter: str, traffic: str,
   from drivefuture_jax.data.navsim import NavsimPaths
   from drivefuture_jax.data.splits import resolve_split
   from drivefuture_jax.metrics.pdm import caching
-  from drivefuture_jax.metrics.pdm.evaluate import load_predictions, score_predictions
+  from drivefuture_jax.metrics.pdm.split_scoring import load_predictions, score_predictions
 
   paths = NavsimPaths(
     openscene_data_root=world / "openscene",
@@ -499,7 +499,7 @@ def _progress_gap(official_npz: Path, ours: dict) -> tuple[int, int, float]:
 def run(args) -> int:
   """Generates worlds, runs both halves, prints the agreement table."""
   from drivefuture_jax.data.synthetic.generator import generate
-  from drivefuture_jax.metrics.pdm.evaluate import COLUMNS
+  from drivefuture_jax.metrics.pdm.split_scoring import COLUMNS
 
   out = Path(args.out).resolve()
   out.mkdir(parents=True, exist_ok=True)

@@ -592,7 +592,7 @@ def main(argv: Sequence[str] | None = None) -> int:
   Returns:
     Exit status (0 on success, 1 on a data error).
   """
-  from drivefuture_jax.config_utils import load_config
+  from drivefuture_jax.runs.configs import load_config
 
   parser = argparse.ArgumentParser(prog="python -m drivefuture_jax.data.cache", description=__doc__)
   parser.add_argument("--split", required=True, help="split name or split YAML path")

@@ -10,7 +10,7 @@ cache entries --(shard by JAX process)--> shuffle(seed, reshuffled each epoch)
 `BatchIterator` moves their batches onto devices with a `jax.sharding.Sharding` (the batch axis
 on the mesh's `data` axis) and saves and restores its position, so a resumed run sees exactly
 the batch it would have seen next. The training batch is a dict whose keys are the fields of
-`drivefuture_jax.losses.Batch` plus `token` ((B,) str, kept on the host); evaluation batches add
+`drivefuture_jax.training.loss.Batch` plus `token` ((B,) str, kept on the host); evaluation batches add
 `valid` (B,) bool, false on padding.
 
 Multi-host: every process reads `1 / process_count` of the tokens and builds its part of the
@@ -44,7 +44,7 @@ BATCH_FIELDS = (
   "future_images",
   "has_future",
 )
-"""Fields of `drivefuture_jax.losses.Batch`, in its order."""
+"""Fields of `drivefuture_jax.training.loss.Batch`, in its order."""
 
 EXTRA_FIELDS = ("has_trajectory", "agent_states", "agent_labels")
 """Cached fields a batch may carry on request (`extra_fields`)."""

@@ -1,7 +1,7 @@
 """The DriveFuture model: BEV encoder, BEV head, trajectory tokenizer, latent dynamics predictor,
 future alignment adapter and the future-conditioned DiT planner, as one NNX module.
 
-The module only holds parameters; training (`drivefuture_jax.losses`) and sampling
+The module only holds parameters; training (`drivefuture_jax.training.loss`) and sampling
 (`drivefuture_jax.diffusion.sampler`) are pure functions that call its methods. `model_from_config`
 is the one place that maps a config section to constructor arguments.
 """

@@ -22,7 +22,7 @@ from flax import nnx
 
 from drivefuture_jax.data.stats import resolve_stats
 from drivefuture_jax.diffusion.schedules import DDPMSchedule
-from drivefuture_jax.losses import loss_config_from_config
+from drivefuture_jax.training.loss import loss_config_from_config
 from drivefuture_jax.models.drivefuture import model_from_config
 from drivefuture_jax.progress import progress_bar
 from drivefuture_jax.training import mesh as mesh_lib

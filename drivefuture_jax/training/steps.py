@@ -10,7 +10,7 @@ import optax
 from flax import nnx
 
 from drivefuture_jax.diffusion.schedules import DDPMSchedule
-from drivefuture_jax.losses import Batch, LossConfig, drivefuture_loss
+from drivefuture_jax.training.loss import Batch, LossConfig, drivefuture_loss
 from drivefuture_jax.models.adapter import latent_align_alpha
 from drivefuture_jax.training.state import TrainState
 

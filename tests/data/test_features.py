@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from drivefuture_jax.config_utils import load_config
+from drivefuture_jax.runs.configs import load_config
 from drivefuture_jax.data import features as F
 from drivefuture_jax.data import maps, stats
 from drivefuture_jax.data.navsim import Annotations, SensorFileError, parse_frame

@@ -15,7 +15,7 @@ import pytest
 
 from drivefuture_jax.data import cache as C
 from drivefuture_jax.data import pipeline as P
-from drivefuture_jax.losses import Batch
+from drivefuture_jax.training.loss import Batch
 
 from .conftest_features import TINY_SETTINGS, make_world, world_paths
 

@@ -19,7 +19,7 @@ import pytest
 from drivefuture_jax.data.navsim import NavsimPaths
 from drivefuture_jax.data.splits import resolve_split
 from drivefuture_jax.metrics.pdm import caching, metric_cache, simulation
-from drivefuture_jax.metrics.pdm.evaluate import COLUMNS, load_predictions, score_predictions
+from drivefuture_jax.metrics.pdm.split_scoring import COLUMNS, load_predictions, score_predictions
 
 pytestmark = pytest.mark.slow
 

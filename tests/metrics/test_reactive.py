@@ -11,7 +11,14 @@ from drivefuture_jax.data.navsim import NavsimPaths
 from drivefuture_jax.data.splits import resolve_split
 from drivefuture_jax.data.synthetic import generate
 from drivefuture_jax.geometry import box_corners
-from drivefuture_jax.metrics.pdm import builder, evaluate, geometry, reactive, scorer, toy_scene
+from drivefuture_jax.metrics.pdm import (
+  builder,
+  geometry,
+  reactive,
+  scorer,
+  split_scoring,
+  toy_scene,
+)
 from drivefuture_jax.metrics.pdm.simulation import PACIFICA
 from drivefuture_jax.metrics.pdm.toy_scene import constant_velocity_poses as cv
 from tests.metrics.reactive_reference import (
@@ -152,12 +159,12 @@ def test_two_stage_cli_reports_traffic(tmp_path):
     scene = loader.get_scene(t)
     speed = float(np.hypot(*scene.current_frame.ego_velocity))
     preds[t] = cv(speed)
-  out = evaluate.score_predictions(
+  out = split_scoring.score_predictions(
     split, preds, metric="epdms", output_dir=tmp_path / "a", paths=paths, progress=False
   )
   assert out["traffic"] == "reactive_idm" and out["valid"] == len(loader.tokens)
   assert np.isfinite(out["score"])
-  forced = evaluate.score_predictions(
+  forced = split_scoring.score_predictions(
     split,
     preds,
     metric="epdms",

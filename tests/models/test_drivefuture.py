@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from drivefuture_jax.config_utils import load_config
+from drivefuture_jax.runs.configs import load_config
 from drivefuture_jax.diffusion.sampler import pfg_sample, sampler_config_from_config
 from drivefuture_jax.diffusion.schedules import DDPMSchedule
-from drivefuture_jax.losses import LossConfig, drivefuture_loss
+from drivefuture_jax.training.loss import LossConfig, drivefuture_loss
 from drivefuture_jax.models.drivefuture import (
   DriveFuture,
   model_from_config,

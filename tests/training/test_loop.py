@@ -8,7 +8,7 @@ import jax
 import numpy as np
 import pytest
 
-from drivefuture_jax.config_utils import load_config
+from drivefuture_jax.runs.configs import load_config
 from drivefuture_jax.training.checkpointing import CheckpointError
 from drivefuture_jax.training.logging import MetricLogger, read_metrics
 from drivefuture_jax.training.loop import ArrayTrainData, NonFiniteLossError, run_training

@@ -4,7 +4,7 @@ import jax
 import numpy as np
 import pytest
 
-from drivefuture_jax.config_utils import load_config
+from drivefuture_jax.runs.configs import load_config
 from drivefuture_jax.training import mesh as mesh_lib
 from tests.conftest import ROOT
 

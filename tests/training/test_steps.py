@@ -12,7 +12,7 @@ import pytest
 from flax import nnx
 
 from drivefuture_jax.diffusion.schedules import DDPMSchedule
-from drivefuture_jax.losses import LossConfig
+from drivefuture_jax.training.loss import LossConfig
 from drivefuture_jax.models.drivefuture import DriveFuture
 from drivefuture_jax.training.optimizer import make_optimizer
 from drivefuture_jax.training.state import TrainState

@@ -4,7 +4,7 @@ Pipeline: feature cache of the split's tokens -> PFG sampler over padded batches
 (100 proposals each) -> one trajectory per token (medoid, design choice 7) -> PDM score
 (PDMS / EPDMS, two-stage aggregation for two-stage splits) -> outputs in one folder:
 
-  scores.csv, summary.json    per-token sub-scores and the aggregate (metrics.pdm.evaluate)
+  scores.csv, summary.json    per-token sub-scores and the aggregate (metrics.pdm.split_scoring)
   proposals.npz               tokens (N,), proposals (N, P, 8, 3), selected (N, 8, 3)
   submission.pkl              the leaderboard file (v1 format, or v2 two-stage format)
   plots/<token>.png           BEV plots of a few scenes: map raster, agents, proposals coloured
@@ -288,7 +288,7 @@ def evaluate(
   Returns:
     The summary (also in summary.json), with "planner" and "outputs" added.
   """
-  from drivefuture_jax.metrics.pdm.evaluate import score_predictions
+  from drivefuture_jax.metrics.pdm.split_scoring import score_predictions
 
   output = pathlib.Path(output)
   output.mkdir(parents=True, exist_ok=True)
@@ -424,7 +424,7 @@ def proposal_scores(split, planned, *, metric: str, tokens) -> dict[str, np.ndar
   from drivefuture_jax.data.navsim import NavsimPaths
   from drivefuture_jax.data.splits import resolve_split
   from drivefuture_jax.metrics.pdm import caching, scorer
-  from drivefuture_jax.metrics.pdm.evaluate import METRICS
+  from drivefuture_jax.metrics.pdm.split_scoring import METRICS
 
   version = METRICS[metric]
   paths = NavsimPaths.from_env()

@@ -1,6 +1,6 @@
 """The end-to-end demo on the synthetic world: generate, train, evaluate, report.
 
-  python -m drivefuture_jax.demo --out runs/demo [--logs 8] [--epochs 60]
+  python -m drivefuture_jax.runs.demo --out runs/demo [--logs 8] [--epochs 60]
 
 Steps (each skipped when its output exists, so a rerun continues):
   1. a synthetic world in NAVSIM's formats under OUT/world (logs, sensor blobs, maps, splits);
@@ -19,7 +19,7 @@ import os
 import pathlib
 import time
 
-from drivefuture_jax.config_utils import load_config
+from drivefuture_jax.runs.configs import load_config
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 COLUMNS = [
@@ -43,7 +43,7 @@ def _log(msg: str) -> None:
 def run_demo(out: pathlib.Path, *, logs: int, epochs: int, seed: int, overrides=()) -> pathlib.Path:
   """Runs every step and returns the report's path."""
   from drivefuture_jax.data.synthetic import generate
-  from drivefuture_jax.evaluation import evaluate
+  from drivefuture_jax.runs.evaluation import evaluate
   from drivefuture_jax.training.compile_cache import enable_compilation_cache
   from drivefuture_jax.training.loop import train
 
@@ -75,12 +75,12 @@ def run_demo(out: pathlib.Path, *, logs: int, epochs: int, seed: int, overrides=
     _log(f"3/4 evaluating {name} on synthetic_test ({i + 1}/{len(runs)})")
     slug = name.split(" (")[0].replace(", ", "_").replace(" ", "_").lower()
     if "workdir" in run:
-      from drivefuture_jax.evaluation import load_config_json
+      from drivefuture_jax.runs.evaluation import load_config_json
 
       cfg = load_config_json(workdir)
       for item in run["config"] or ():
         key, _, raw = item.partition("=")
-        from drivefuture_jax.config_utils import apply_override
+        from drivefuture_jax.runs.configs import apply_override
 
         apply_override(cfg, key, raw)
       summaries[name] = evaluate(
@@ -165,7 +165,7 @@ def write_report(
 
 def main(argv=None) -> int:
   ap = argparse.ArgumentParser(
-    prog="python -m drivefuture_jax.demo",
+    prog="python -m drivefuture_jax.runs.demo",
     description=__doc__,
     formatter_class=argparse.RawDescriptionHelpFormatter,
   )

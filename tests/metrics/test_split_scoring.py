@@ -16,7 +16,14 @@ from drivefuture_jax.data.navsim import NavsimPaths
 from drivefuture_jax.data.splits import TwoStageGroup, TwoStageMapping, resolve_split
 from drivefuture_jax.data.synthetic import generate
 from drivefuture_jax.metrics import submission
-from drivefuture_jax.metrics.pdm import aggregate, builder, caching, evaluate, route, scene_inputs
+from drivefuture_jax.metrics.pdm import (
+  aggregate,
+  builder,
+  caching,
+  route,
+  scene_inputs,
+  split_scoring,
+)
 from drivefuture_jax.metrics.pdm import scorer as pdm_scorer
 from drivefuture_jax.metrics.pdm.toy_scene import constant_velocity_poses
 
@@ -74,7 +81,7 @@ def human_scores(world, test_split, tmp_path_factory):
   _, paths = world
   split, loader = test_split
   out = tmp_path_factory.mktemp("human")
-  return evaluate.score_predictions(
+  return split_scoring.score_predictions(
     split, _predictions(loader), metric="epdms", output_dir=out, paths=paths, progress=False
   ), out
 
@@ -101,7 +108,7 @@ def test_human_trajectory_scores_near_top(human_scores, test_split):
 def test_constant_velocity_scores_lower(world, test_split, human_scores, tmp_path):
   _, paths = world
   split, loader = test_split
-  cv = evaluate.score_predictions(
+  cv = split_scoring.score_predictions(
     split,
     _predictions(loader, "cv"),
     metric="epdms",
@@ -321,16 +328,16 @@ def test_cli_reports_missing_and_unused_predictions(
 
 
 def test_coverage_warnings_silent_when_predictions_match():
-  cov = evaluate.prediction_coverage(["a", "b"], {"b": 0, "a": 0})
+  cov = split_scoring.prediction_coverage(["a", "b"], {"b": 0, "a": 0})
   assert cov == {
     "missing_predictions": 0,
     "missing_prediction_examples": [],
     "unused_predictions": 0,
     "unused_prediction_examples": [],
   }
-  assert evaluate.coverage_warnings({"split": "s", "tokens": 2, **cov}) == []
-  cov = evaluate.prediction_coverage(["a", "b"], ["b", "z"])
-  lines = evaluate.coverage_warnings({"split": "s", "tokens": 2, **cov})
+  assert split_scoring.coverage_warnings({"split": "s", "tokens": 2, **cov}) == []
+  cov = split_scoring.prediction_coverage(["a", "b"], ["b", "z"])
+  lines = split_scoring.coverage_warnings({"split": "s", "tokens": 2, **cov})
   assert lines == [
     "warning: 1 of 2 tokens of split s has no prediction (e.g. a): not scored (invalid rows, "
     "listed in summary.json's failed_tokens); the mean scores cover the other 1 token only",
@@ -344,7 +351,7 @@ def test_submission_pickle_predictions(tmp_path, test_split):
   team = {k: "x" for k in submission.TEAM_FIELDS}
   path = tmp_path / "submission.pkl"
   submission.write_submission(path, team=team, predictions=preds)
-  loaded = evaluate.load_predictions(path)
+  loaded = split_scoring.load_predictions(path)
   assert sorted(loaded) == sorted(preds)
   for t in preds:
     np.testing.assert_allclose(loaded[t], preds[t], atol=1e-5)
@@ -354,7 +361,7 @@ def test_v1_and_v2_columns(world, test_split, tmp_path):
   _, paths = world
   split, loader = test_split
   preds = _predictions(loader)
-  s1 = evaluate.score_predictions(
+  s1 = split_scoring.score_predictions(
     split, preds, metric="pdms", output_dir=tmp_path / "v1", paths=paths, progress=False
   )
   header, rows = _read_csv(tmp_path / "v1" / "scores.csv")
@@ -423,11 +430,11 @@ def test_two_stage_split_end_to_end(world, tmp_path):
   split = resolve_split("synthetic_hard_two_stage", paths)
   loader = split.scene_loader(paths, sensors=False)
   preds = _predictions(loader)
-  summary = evaluate.score_predictions(
+  summary = split_scoring.score_predictions(
     split, preds, metric="epdms", output_dir=tmp_path, paths=paths, progress=False
   )
   header, rows = _read_csv(tmp_path / "scores.csv")
-  assert header[-5:] == list(evaluate.TWO_STAGE_COLUMNS)
+  assert header[-5:] == list(split_scoring.TWO_STAGE_COLUMNS)
   assert summary["valid"] == len(loader.tokens)
   assert summary["two_stage"]["groups"] == len(split.two_stage_mapping.groups)
   # Two-stage EC is always defined, and a pair shares it.

@@ -66,7 +66,7 @@ class ExploreSettings:
     config: config file of a fresh or briefly trained model.
     workdir: training run whose latest checkpoint is loaded when it has one.
     world: synthetic world root (openscene/, maps/); empty: the demo's world (`runs/demo/world`,
-      written by `python -m drivefuture_jax.demo`) when present, else a world generated in a
+      written by `python -m drivefuture_jax.runs.demo`) when present, else a world generated in a
       temporary folder. A named folder without a world is generated.
     split: split the scenes are picked from.
     num_scenes: B, scenes shown and scored.
@@ -232,7 +232,7 @@ class Planner:
 
 def load_trained_model(workdir: str | os.PathLike, config=None, *, use_ema: bool = True) -> Planner:
   """The latest checkpoint of a training run, as evaluate.py loads it
-  (`drivefuture_jax.evaluation.load_trained_model`).
+  (`drivefuture_jax.runs.evaluation.load_trained_model`).
 
   Args:
     workdir: the run folder (checkpoints/, config.json).
@@ -245,7 +245,7 @@ def load_trained_model(workdir: str | os.PathLike, config=None, *, use_ema: bool
   Raises:
     CheckpointError: no run or checkpoint there, or one that does not match the config.
   """
-  from drivefuture_jax.evaluation import load_trained_model as load
+  from drivefuture_jax.runs.evaluation import load_trained_model as load
 
   loaded = load(workdir, config=config, use_ema=use_ema)
   source = f"checkpoint {loaded.workdir} step {loaded.step}"
@@ -267,7 +267,7 @@ def load_planner(settings: ExploreSettings) -> Planner:
   Returns:
     The planner; `source` says which of the three it is.
   """
-  from drivefuture_jax.config_utils import load_config
+  from drivefuture_jax.runs.configs import load_config
   from drivefuture_jax.models.drivefuture import model_from_config
 
   workdir = settings.path(settings.workdir)
