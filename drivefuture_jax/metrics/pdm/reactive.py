@@ -142,6 +142,41 @@ def nearest_pose(line: np.ndarray, point: np.ndarray) -> tuple[float, np.ndarray
   return s, p1, float(h), float(d[i])
 
 
+def nearest_poses(line: np.ndarray, points: np.ndarray):
+  """`nearest_pose` of several points on one polyline at once, bit for bit the same.
+
+  Args:
+    line: (M, 2) vertices; points: (V, 2).
+
+  Returns:
+    arc lengths (V,), nearest points (V, 2), headings (V,), distances (V,).
+  """
+  a, b = line[:-1], line[1:]
+  ab = b - a
+  l2 = (ab**2).sum(-1)
+  rel = points[:, None, :] - a[None]  # (V, M - 1, 2)
+  t = np.clip((rel * ab).sum(-1) / np.maximum(l2, 1e-300), 0.0, 1.0)
+  t = np.where(l2 > 0, t, 0.0)
+  q = a + t[..., None] * ab
+  d = np.linalg.norm(q - points[:, None, :], axis=-1)
+  i = np.argmin(d, axis=-1)
+  rows = np.arange(len(points))
+  cum = _arc(line)
+  s = cum[i] + t[rows, i] * np.sqrt(l2[i])
+  end = cum[-1]
+
+  def at(dist):
+    dist = np.minimum(np.maximum(dist, 0.0), end)
+    return np.stack([np.interp(dist, cum, line[:, 0]), np.interp(dist, cum, line[:, 1])], -1)
+
+  p1, p2, p0 = at(s), at(s + HEADING_LOOKAHEAD), at(s - HEADING_LOOKAHEAD)
+  same = np.all(p1 == p2, axis=-1)
+  tail = np.where(same[:, None], p0, p1)
+  head = np.where(same[:, None], p1, p2)
+  h = np.arctan2(head[:, 1] - tail[:, 1], head[:, 0] - tail[:, 0])
+  return s, p1, h, d[rows, i]
+
+
 def idm_path(baseline: np.ndarray) -> np.ndarray:
   """nuPlan's IDM path of a baseline (M, 3): repeated points and the last vertex dropped.
 
@@ -216,22 +251,37 @@ def idm_arrays(
   ego_box = ego_coords(ego_state[None])[0, :4]
   snaps = []  # (vehicle, snapped box, lane id, progress, speed) in the order of `todo`
   ego_speed = float(np.hypot(ego_state[3], ego_state[4]))
+  # Lanes each vehicle may snap to: those holding it, or the connectors holding it inside an
+  # intersection.
+  cands = []
+  for col in range(len(todo)):
+    in_lane = holds[:, col] & is_lane
+    if in_lane.any():
+      cands.append(np.flatnonzero(in_lane))
+    elif in_inter[col]:
+      cands.append(np.flatnonzero(holds[:, col] & ~is_lane))
+    else:
+      cands.append(np.zeros(0, dtype=int))
+  # Every vehicle projected on each of its candidate lanes, one batch per lane:
+  # projections[lane][vehicle column] = (arc length, point, heading, distance).
+  projections = {}
+  for c in sorted({int(c) for cand in cands for c in cand}):
+    cols = [col for col, cand in enumerate(cands) if c in cand]
+    s, q, h, dev = nearest_poses(lane_paths[lane_rows[c].id][:, :2], boxes0[todo[cols], :2])
+    projections[c] = {
+      col: (float(s[j]), q[j], float(h[j]), float(dev[j])) for j, col in enumerate(cols)
+    }
   for col, i in enumerate(todo):
     raw = float(np.hypot(*velocity0[i]))
     stationary = bool(raw < config.parked_speed)  # NaN velocities are not stationary
     v = raw if np.all(np.isfinite(velocity0[i])) else ego_speed
     in_lane = holds[:, col] & is_lane
-    if in_lane.any():
-      cand = np.flatnonzero(in_lane)
-    elif in_inter[col]:
-      cand = np.flatnonzero(holds[:, col] & ~is_lane)
-    else:
-      cand = np.zeros(0, dtype=int)
+    cand = cands[col]
     in_lane_layer = bool(in_lane.any() or in_inter[col])
     if len(cand) == 0:
       parked[i] = stationary and not in_lane_layer
       continue
-    proj = [nearest_pose(lane_paths[lane_rows[c].id][:, :2], boxes0[i, :2]) for c in cand]
+    proj = [projections[c][col] for c in cand]
     k = int(np.argmin([abs(p[2] - boxes0[i, 2]) for p in proj]))
     s, q, h, dev = proj[k]
     if dev > config.idm_snap_threshold:
