@@ -147,3 +147,18 @@ def test_targets_in_worker_processes(world_paths, tmp_path):
 def test_missing_targets_folder_names_the_command(tmp_path):
   with pytest.raises(targets.TargetsError, match="python -m drivefuture_jax.scorer.targets"):
     targets.TargetStore(tmp_path)
+
+
+def test_cli_writes_shards_beside_the_feature_caches(world_paths, tmp_path, capsys):
+  from drivefuture_jax.scorer.vocab import save_vocabulary
+
+  vocab = small_vocabulary(4, seed=5)
+  path = save_vocabulary(vocab, tmp_path / "v.npz")
+  args = ["--split", "synthetic_train", "--vocab", str(path), "--workers", "1", "--max-scenes", "1"]
+  assert targets.main(args) == 0
+  assert "1 built" in capsys.readouterr().out
+  store = targets.TargetStore(targets.default_targets_dir(vocab, world_paths), vocab)
+  assert len(store) == 1
+  assert store.targets_dir.parent == world_paths.training_cache()
+  assert targets.main(["--split", "synthetic_train", "--vocab", str(tmp_path / "no.npz")]) == 1
+  assert "scorer.vocab" in capsys.readouterr().err
