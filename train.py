@@ -1,17 +1,19 @@
 """Train DriveFuture: `python train.py --config configs/navtrain.py --workdir runs/navtrain`.
 
-Any config value can be overridden: `--config.train.batch_size=32`. An existing workdir resumes
-from its latest checkpoint; SIGTERM/SIGINT save a checkpoint before stopping.
+Any config value can be overridden: `--config.train.batch_size=32`; a named variant is
+`--config configs/demo.py:tiny`. Configs are locked: an override of a field that does not exist
+is an error. An existing workdir resumes from its latest checkpoint; SIGTERM/SIGINT save a
+checkpoint before stopping.
 """
 
 from absl import app, flags, logging
 from ml_collections import config_flags
 
+from drivefuture_jax.runs.training import train
 from drivefuture_jax.training.compile_cache import enable_compilation_cache
-from drivefuture_jax.training.loop import train
 
 _CONFIG = config_flags.DEFINE_config_file(
-  "config", None, "config file (get_config())", lock_config=False
+  "config", None, "config file (get_config()), optionally file.py:variant", lock_config=True
 )
 _WORKDIR = flags.DEFINE_string("workdir", None, "run directory (checkpoints, logs, config)")
 _MAX_STEPS = flags.DEFINE_integer("max_steps", None, "stop after this many steps (default: epochs)")

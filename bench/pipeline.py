@@ -25,11 +25,11 @@ import numpy as np
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from drivefuture_jax.runs.configs import load_config  # noqa: E402
 from drivefuture_jax.data import cache as feature_cache  # noqa: E402
 from drivefuture_jax.data import pipeline  # noqa: E402
-from drivefuture_jax.data.features import FeatureSettings  # noqa: E402
 from drivefuture_jax.data.navsim import NavsimPaths  # noqa: E402
+from drivefuture_jax.runs import build  # noqa: E402
+from drivefuture_jax.runs.configs import load_config  # noqa: E402
 
 SPLIT = "synthetic_train"
 
@@ -55,14 +55,13 @@ def train_step_rate(config, batch_size: int, steps: int) -> float:
   from flax import nnx
 
   from drivefuture_jax.diffusion.schedules import DDPMSchedule
-  from drivefuture_jax.training.loss import Batch, drivefuture_loss, loss_config_from_config
-  from drivefuture_jax.models.drivefuture import model_from_config
+  from drivefuture_jax.training.loss import Batch, drivefuture_loss
 
   m = config.model
-  model = model_from_config(m)
+  model = build.build_model(config)
   graphdef, params = nnx.split(model)
   schedule = DDPMSchedule(num_train_timesteps=config.diffusion.num_train_timesteps)
-  cfg = loss_config_from_config(config)
+  cfg = build.loss_config(config)
 
   def loss(params, batch, key):
     return drivefuture_loss(
@@ -132,7 +131,7 @@ def main() -> None:
   batch_sizes = {"demo": demo.train.batch_size, "navtrain": 16}
   rates = {}
   for name, config in (("demo", demo), ("navtrain", navtrain_size)):
-    settings = FeatureSettings.from_config(config)
+    settings = build.feature_settings(config)
     report = feature_cache.build_cache(
       SPLIT, settings, tmp / f"cache_{name}", args.cache_workers, paths=paths, progress=False
     )

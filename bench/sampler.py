@@ -32,11 +32,11 @@ from flax import nnx
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
-from drivefuture_jax.runs.configs import load_config  # noqa: E402
 from drivefuture_jax.diffusion import sampler as pfg  # noqa: E402
 from drivefuture_jax.diffusion.guidance import StepWeights, step_weights  # noqa: E402
 from drivefuture_jax.diffusion.schedules import DDPMSchedule  # noqa: E402
-from drivefuture_jax.models.drivefuture import model_from_config  # noqa: E402
+from drivefuture_jax.runs import build  # noqa: E402
+from drivefuture_jax.runs.configs import load_config  # noqa: E402
 
 
 def compiled(fn, *args):
@@ -182,9 +182,9 @@ def run(config_path: str, overrides, scenes: int, dtype: str, single_branch: boo
   if single_branch:
     ov += ["model.use_wm=False", "sampler.use_dspcfg=False"]
   config = load_config(config_path, ov)
-  model = model_from_config(config.model)
+  model = build.build_model(config)
   graphdef, params = nnx.split(model)
-  sconf = pfg.sampler_config_from_config(config)
+  sconf = build.sampler_config(config)
   schedule = DDPMSchedule(num_train_timesteps=config.diffusion.num_train_timesteps)
   m = config.model
   n_tokens = m.bev_grid[0] * m.bev_grid[1] + 1
@@ -254,7 +254,7 @@ def main():
   encoder = None
   if not args.skip_backbone:
     config = load_config(args.config, args.overrides)
-    graphdef, params = nnx.split(model_from_config(config.model))
+    graphdef, params = nnx.split(build.build_model(config))
     m = config.model
     images = jnp.zeros((1, m.num_frames, m.num_views, *m.image_size, 3), jnp.uint8)
     status = jnp.zeros((1, 8))

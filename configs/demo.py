@@ -1,6 +1,8 @@
 """CPU-sized DriveFuture for the synthetic world: the paper's structure at small widths and images.
 
-Used by the tests and the end-to-end demo. Same code path as configs/navtrain.py.
+Used by the end-to-end demo; `configs/demo.py:tiny` is the size the tests run (the whole model
+compiles in seconds, train.py and evaluate.py finish in seconds). Same code path as
+configs/navtrain.py.
 """
 
 import importlib.util
@@ -17,7 +19,9 @@ def _navtrain() -> ml_collections.ConfigDict:
   return module.get_config()
 
 
-def get_config() -> ml_collections.ConfigDict:
+def get_config(variant: str | None = None) -> ml_collections.ConfigDict:
+  if variant not in VARIANTS:
+    raise ValueError(f"configs/demo.py has the variants {sorted(v for v in VARIANTS if v)}")
   c = _navtrain()
   m = c.model
   m.backbone = "tiny"
@@ -52,4 +56,30 @@ def get_config() -> ml_collections.ConfigDict:
   c.data.num_workers = 0
   c.data.cache_workers = 2
   c.data.bev_pixel_size = 1.0  # 32 x 64 cells cover the same 32 m x 64 m as navtrain
+  if variant == "tiny":
+    _tiny(c)
   return c
+
+
+def _tiny(c: ml_collections.ConfigDict) -> None:
+  """Test size: small images and widths, few proposals and steps, one log line per step."""
+  m = c.model
+  m.image_size = (32, 128)
+  m.anchor_grid = (1, 4)
+  m.backbone_width = 8
+  m.d_model = 32
+  m.num_heads = 4
+  m.ffn_dim = 64
+  m.wm_ffn_dim = 64
+  m.bev_grid = (2, 2)
+  m.bev_size = (8, 16)
+  m.wm_queries = 4
+  c.data.bev_pixel_size = 4.0
+  c.data.cache_workers = 0
+  c.sampler.num_proposals = 6
+  c.sampler.num_steps = 10
+  c.train.batch_size = 2
+  c.train.log_every = 1
+
+
+VARIANTS = (None, "tiny")

@@ -1,9 +1,12 @@
 """Paper-faithful DriveFuture settings for NAVSIM navtrain (the paper's model table and setup).
 
-Load with `--config configs/navtrain.py`; override any field with `--config.a.b=value`.
+Load with `--config configs/navtrain.py`; override any field with `--config.a.b=value`. The
+paper's numbers come from `drivefuture_jax.paper`, the one table of them.
 """
 
 import ml_collections
+
+from drivefuture_jax import paper
 
 
 def get_config() -> ml_collections.ConfigDict:
@@ -12,31 +15,31 @@ def get_config() -> ml_collections.ConfigDict:
 
   # ---- model -------------------------------------------------------------------------------
   m = c.model = ml_collections.ConfigDict()
-  m.backbone = "vovnet99"  # vovnet99 (V2-99) | resnet34 | tiny
+  m.backbone = paper.BACKBONE  # vovnet99 (V2-99) | resnet34 | tiny
   m.backbone_width = 32  # only for the tiny CNN
   m.backbone_norm = "frozen_bn"  # frozen_bn (affine Params) | group_norm
-  m.image_size = (512, 2048)  # (H, W) of each stitched panorama
-  m.num_frames = 2  # t and t - 0.5 s
-  m.num_views = 2  # front (L0, F0, R0) and rear (L2, B0, R2) panoramas
-  m.anchor_grid = (16, 64)  # image features pooled to this grid per view
-  m.bev_grid = (8, 8)  # 64 learnable BEV queries
-  m.bev_layers = 2  # BEV query decoder layers (self-attn, cross-attn to image tokens, FFN)
-  m.d_model = 256
-  m.num_heads = 8
-  m.ffn_dim = 1024  # FFN width of BEV encoder and DiT blocks
-  m.status_dim = 8  # driving command (4), velocity (2), acceleration (2)
-  m.bev_classes = 7
-  m.bev_size = (128, 256)  # BEV semantic map, 0.25 m per pixel
-  m.horizon = 8  # 8 poses at 0.5 s
-  m.dt = 0.5
+  m.image_size = paper.IMAGE_SIZE  # (H, W) of each stitched panorama
+  m.num_frames = paper.NUM_FRAMES  # t and t - 0.5 s
+  m.num_views = paper.NUM_VIEWS  # front (L0, F0, R0) and rear (L2, B0, R2) panoramas
+  m.anchor_grid = paper.ANCHOR_GRID  # image features pooled to this grid per view
+  m.bev_grid = paper.BEV_GRID  # 64 learnable BEV queries
+  m.bev_layers = paper.BEV_LAYERS  # query decoder layers: self-attn, cross-attn to images, FFN
+  m.d_model = paper.D_MODEL
+  m.num_heads = paper.NUM_HEADS
+  m.ffn_dim = paper.FFN_DIM  # FFN width of BEV encoder and DiT blocks
+  m.status_dim = paper.STATUS_DIM  # driving command (4), velocity (2), acceleration (2)
+  m.bev_classes = paper.BEV_CLASSES
+  m.bev_size = paper.BEV_SIZE  # BEV semantic map, 0.25 m per pixel
+  m.horizon = paper.HORIZON  # 8 poses at 0.5 s
+  m.dt = paper.DT
   # Per-step (dx, dy) statistics: set by train.py from data.traj_stats, kept in config.json.
-  m.traj_mean = (2.9502, 0.0607)
-  m.traj_std = (4.5253, 5.0728)
-  m.wm_queries = 16  # K future queries
-  m.wm_layers = 4
-  m.wm_ffn_dim = 2048
-  m.dit_layers = 5
-  m.dit_heads = 8
+  m.traj_mean = paper.NAVTRAIN_TRAJ_MEAN
+  m.traj_std = paper.NAVTRAIN_TRAJ_STD
+  m.wm_queries = paper.WM_QUERIES  # K future queries
+  m.wm_layers = paper.WM_LAYERS
+  m.wm_ffn_dim = paper.WM_FFN_DIM
+  m.dit_layers = paper.DIT_LAYERS
+  m.dit_heads = paper.DIT_HEADS
   m.action_tokens = "single"  # single (one noisy action token) | per_step (8 tokens)
   # compute dtype: bfloat16 as the paper trains (float32 parameters, float32 accumulation), or
   # float32
@@ -45,44 +48,44 @@ def get_config() -> ml_collections.ConfigDict:
   m.use_wm = True
   m.use_wm_to_dit = True
   m.use_interact = True
-  m.future_frame_offset = 3  # t_f = 1.5 s at 2 Hz
+  m.future_frame_offset = paper.FUTURE_FRAME_OFFSET  # t_f = 1.5 s at 2 Hz
 
   # ---- diffusion (design choice 1) ---------------------------------------------------------
   d = c.diffusion = ml_collections.ConfigDict()
-  d.num_train_timesteps = 100
-  d.beta_schedule = "squaredcos_cap_v2"
+  d.num_train_timesteps = paper.NUM_TRAIN_TIMESTEPS
+  d.beta_schedule = paper.BETA_SCHEDULE
   d.clip_sample = True
   d.clip_range = 4.0  # (dx, dy) in standard deviations; (sin, cos) always [-1, 1]
 
   # ---- sampler: Progressive Foresight Guidance ---------------------------------------------
   s = c.sampler = ml_collections.ConfigDict()
-  s.num_proposals = 100
+  s.num_proposals = paper.NUM_PROPOSALS
   s.method = "ddpm"  # ddpm (all training steps) | ddim
-  s.num_steps = 100
+  s.num_steps = paper.NUM_TRAIN_TIMESTEPS
   s.use_dspcfg = True  # PFG on
   s.use_kinematic_extrap = True
-  s.w_kin_max = 1.5
-  s.rho = 0.7
-  s.w_tw_max = 2.5
-  s.nu = 0.3
+  s.w_kin_max = paper.W_KIN_MAX
+  s.rho = paper.RHO
+  s.w_tw_max = paper.W_TW_MAX
+  s.nu = paper.NU
   s.selection = "medoid"  # design choice 7 without a scorer
 
   # ---- training ------------------------------------------------------------------------------
   t = c.train = ml_collections.ConfigDict()
-  t.p_gt = 0.4
-  t.p_kin = 0.4
-  t.p_null = 0.2
-  t.lambda_plan = 10.0
-  t.lambda_bev = 10.0
+  t.p_gt = paper.P_GT
+  t.p_kin = paper.P_KIN
+  t.p_null = paper.P_NULL
+  t.lambda_plan = paper.LAMBDA_PLAN
+  t.lambda_bev = paper.LAMBDA_BEV
   t.force_alpha_one = False
-  t.latent_align_beta = 0.25  # per epoch (design choice 3)
-  t.latent_align_e0 = 0.83  # fraction of the epochs
-  t.epochs = 100
-  t.batch_size = 16  # per device: 16 x 8 GPUs x 5 accumulation = 640 samples per update
-  t.grad_accum = 5
+  t.latent_align_beta = paper.LATENT_ALIGN_BETA  # per epoch (design choice 3)
+  t.latent_align_e0 = paper.LATENT_ALIGN_E0  # fraction of the epochs
+  t.epochs = paper.EPOCHS
+  t.batch_size = paper.BATCH_SIZE  # per device: 16 x 8 GPUs x 5 accumulation = 640 per update
+  t.grad_accum = paper.GRAD_ACCUM
   t.optimizer = "adam"  # adam | adamw | sgd
-  t.learning_rate = 1e-4
-  t.grad_clip = 1.0
+  t.learning_rate = paper.LEARNING_RATE
+  t.grad_clip = paper.GRAD_CLIP
   t.warmup_steps = 0
   t.cosine_decay = False
   t.ema_decay = 0.0  # 0 disables EMA
@@ -100,9 +103,9 @@ def get_config() -> ml_collections.ConfigDict:
   # feature cache (`python -m drivefuture_jax.data.cache`); its content hash covers these
   data.cache_dir = ""  # "" = $NAVSIM_EXP_ROOT/training_cache/drivefuture_<settings hash>
   data.cache_workers = 8  # processes building the cache
-  data.crop_top_bottom = 28 / 1080  # TransFuser's camera crops, as fractions of the image
-  data.crop_sides = 416 / 1920  # side cameras (L0, R0, L2, R2) only
-  data.bev_pixel_size = 0.25  # metres per BEV label cell (model.bev_size cells)
+  data.crop_top_bottom = paper.CROP_TOP_BOTTOM  # TransFuser crops, fractions of the image
+  data.crop_sides = paper.CROP_SIDES  # side cameras (L0, R0, L2, R2) only
+  data.bev_pixel_size = paper.BEV_PIXEL_SIZE  # metres per BEV label cell (model.bev_size cells)
   data.num_agents = 30  # nearest vehicle boxes kept for agent heads
   data.jpeg_quality = 90  # cached panoramas
   data.allow_missing_history = False  # True: repeat frame t where t - 0.5 s has no images

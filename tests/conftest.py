@@ -21,27 +21,13 @@ os.environ.setdefault("DRIVEFUTURE_JAX_CACHE", str(ROOT / ".jax_cache"))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 
-TINY_MODEL_OVERRIDES = [
-  "model.image_size=(32, 128)",
-  "model.anchor_grid=(1, 4)",
-  "model.backbone_width=8",
-  "model.d_model=32",
-  "model.num_heads=4",
-  "model.ffn_dim=64",
-  "model.wm_ffn_dim=64",
-  "model.bev_grid=(2, 2)",
-  "model.bev_size=(8, 16)",
-  "model.wm_queries=4",
-]
-"""Overrides of configs/demo.py that make the whole model compile in seconds."""
+TINY_CONFIG = str(ROOT / "configs" / "demo.py") + ":tiny"
+"""The test size of the demo config: whole models compile, train and sample in seconds."""
 
 
 def tiny_config(overrides=()):
-  """configs/demo.py with small images and widths."""
-  return load_config(
-    ROOT / "configs" / "demo.py",
-    [*TINY_MODEL_OVERRIDES, "sampler.num_proposals=6", "sampler.num_steps=10", *overrides],
-  )
+  """configs/demo.py:tiny with `a.b=value` overrides."""
+  return load_config(TINY_CONFIG, overrides)
 
 
 @pytest.fixture
@@ -74,18 +60,6 @@ def random_batch(config, batch_size: int, seed: int = 0) -> Batch:
     future_images=jnp.asarray(rng.integers(0, 256, (batch_size, m.num_views, h, w, 3)), jnp.uint8),
     has_future=jnp.asarray(rng.random(batch_size) < 0.7),
   )
-
-
-TINY_TRAIN_OVERRIDES = [
-  *TINY_MODEL_OVERRIDES,
-  "data.bev_pixel_size=4.0",
-  "data.cache_workers=0",
-  "sampler.num_proposals=4",
-  "sampler.num_steps=10",
-  "train.batch_size=2",
-  "train.log_every=1",
-]
-"""Overrides of configs/demo.py that make train.py / evaluate.py runs take seconds."""
 
 
 @pytest.fixture(scope="session")

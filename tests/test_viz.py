@@ -25,14 +25,12 @@ from drivefuture_jax.diffusion.sampler import (
   make_sample_fn,
 )
 from drivefuture_jax.metrics.pdm.toy_scene import constant_velocity_poses
-from drivefuture_jax.models.drivefuture import model_from_config
-from drivefuture_jax.runs import explore
+from drivefuture_jax.runs import build, explore
 from drivefuture_jax.training.checkpointing import (
   Checkpointer,
   CheckpointError,
   save_config_json,
 )
-from drivefuture_jax.training.optimizer import make_optimizer
 from drivefuture_jax.training.state import TrainState
 from drivefuture_jax.viz import plots
 
@@ -248,7 +246,7 @@ def test_camera_panorama_projects_the_human_future_into_the_front_view(world):
 @pytest.fixture(scope="module")
 def planner():
   config = tiny_config()
-  graphdef, params = nnx.split(model_from_config(config.model, seed=0))
+  graphdef, params = nnx.split(build.build_model(config, seed=0))
   # A fresh model's future attention starts at zero; perturb it so guidance changes the output.
   rng = np.random.default_rng(3)
   leaves, tree = jax.tree.flatten(params)
@@ -292,9 +290,7 @@ def test_sample_with_schedule_matches_the_sampler(planner):
   assert len(planner._samplers) == 1  # one compiled sampler for both schedules
 
   fig = plots.plot_denoising_trace(
-    out.trace,
-    traj_mean=planner.traj_mean,
-    traj_std=planner.traj_std,
+    **explore.denoising_trace(planner, out, 0),
     steps=[0, 2, 4],
     kinematic=explore.kinematic_rollouts(batch)[0],
   )
@@ -310,19 +306,21 @@ def test_sample_with_schedule_matches_the_sampler(planner):
   (segments,) = [c for c in panels[2].collections if c.get_gid() == "proposals"]
   assert len(segments.get_segments()) == 3
   with pytest.raises(ValueError, match="outside"):
-    plots.plot_denoising_trace(out.trace, traj_mean=(0, 0), traj_std=(1, 1), steps=[5])
+    plots.plot_denoising_trace(**explore.denoising_trace(planner, out, 0), steps=[5])
+  with pytest.raises(ValueError, match=r"\(S, P, T, 3\)"):
+    plots.plot_denoising_trace(np.zeros((5, 8, 3)), out.trace.w_kin, out.trace.w_tw)
   _render(fig)
 
 
 def test_load_trained_model_restores_the_saved_params(tmp_path, planner):
   config = planner.config
-  t = config.train
-  optimizer, _ = make_optimizer(learning_rate=t.learning_rate, grad_clip=t.grad_clip)
-  state = TrainState.create(planner.params, optimizer, seed=0, ema=t.ema_decay > 0)
+  settings = build.train_settings(config)
+  optimizer, _ = settings.make_optimizer()
+  state = TrainState.create(planner.params, optimizer, seed=0, ema=settings.ema_decay > 0)
   checkpointer = Checkpointer(tmp_path)
   checkpointer.save(7, state)
   checkpointer.close()
-  save_config_json(tmp_path, config)
+  save_config_json(tmp_path, build.record(config))
   loaded = explore.load_trained_model(tmp_path)
   assert loaded.step == 7 and "step 7" in loaded.source
   jax.tree.map(

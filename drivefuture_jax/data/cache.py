@@ -18,19 +18,17 @@ settings skips the tokens whose entry exists. `settings.json` is written before 
 and a cache whose settings differ is refused. Tokens whose camera images are missing are skipped
 and listed in the manifest and the report.
 
-Command line: `python -m drivefuture_jax.data.cache --split NAME --config configs/demo.py`
-(`--cache-dir DIR`, `--workers N`, `--config.a.b=value` overrides).
+Command line (from a config): `python -m drivefuture_jax.runs.cache --split NAME --config
+configs/demo.py` (`--cache-dir DIR`, `--workers N`, `--config.a.b=value` overrides).
 """
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import io
 import json
 import multiprocessing
 import os
-import sys
 import time
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
@@ -42,7 +40,12 @@ from PIL import Image
 from drivefuture_jax.data import maps
 from drivefuture_jax.data.features import FeatureSettings, compute_features
 from drivefuture_jax.data.navsim import NavsimDataError, NavsimPaths, SensorFileError
-from drivefuture_jax.data.scenes import SceneWindow, load_synthetic_scene, scene_from_window
+from drivefuture_jax.data.scenes import (
+  SceneWindow,
+  load_synthetic_scene,
+  load_synthetic_scene_metadata,
+  scene_from_window,
+)
 from drivefuture_jax.data.splits import Split, resolve_split
 from drivefuture_jax.progress import progress_bar
 
@@ -433,20 +436,9 @@ def _existing_entries(cache_dir: Path) -> dict[str, str]:
   return found
 
 
-def _settings_of(config_or_settings: Any) -> FeatureSettings:
-  if isinstance(config_or_settings, FeatureSettings):
-    return config_or_settings
-  if hasattr(config_or_settings, "model") and hasattr(config_or_settings, "data"):
-    return FeatureSettings.from_config(config_or_settings)
-  raise TypeError(
-    f"build_cache needs a FeatureSettings or a config with model and data sections, got "
-    f"{type(config_or_settings).__name__}"
-  )
-
-
 def build_cache(
   split: str | Split,
-  config_or_settings: Any,
+  settings: FeatureSettings,
   cache_dir: str | os.PathLike | None = None,
   workers: int = 0,
   *,
@@ -458,7 +450,7 @@ def build_cache(
 
   Args:
     split: a split name or path (`resolve_split`) or a resolved `Split`.
-    config_or_settings: a config (`configs/*.py`) or `FeatureSettings`.
+    settings: what the cache holds (`drivefuture_jax.runs.build.feature_settings` of a config).
     cache_dir: the cache folder; default `default_cache_dir(settings)`.
     workers: worker processes; 0 computes in this process.
     paths: data roots (default: environment).
@@ -473,7 +465,8 @@ def build_cache(
     NavsimDataError: a log, map or split is broken (missing camera images only skip tokens).
   """
   t_start = time.perf_counter()
-  settings = _settings_of(config_or_settings)
+  if not isinstance(settings, FeatureSettings):
+    raise TypeError(f"build_cache needs FeatureSettings, got {type(settings).__name__}")
   paths = NavsimPaths.from_env() if paths is None else paths
   split = split if isinstance(split, Split) else resolve_split(split, paths)
   cache_dir = Path(cache_dir) if cache_dir else default_cache_dir(settings, paths)
@@ -546,8 +539,6 @@ def build_cache(
 
 
 def _synthetic_log(path: Path) -> str:
-  from drivefuture_jax.data.scenes import load_synthetic_scene_metadata
-
   return load_synthetic_scene_metadata(path).log_name
 
 
@@ -580,43 +571,3 @@ def _run(tasks: Sequence, context: _WorkerContext, workers: int, progress: bool)
         bar.update(1)
   finally:
     bar.close()
-
-
-# ---------------------------------------------------------------------------------------------
-# Command line
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-  """`python -m drivefuture_jax.data.cache --split NAME --config CONFIG [--config.a.b=v ...]`.
-
-  Returns:
-    Exit status (0 on success, 1 on a data error).
-  """
-  from drivefuture_jax.runs.configs import load_config
-
-  parser = argparse.ArgumentParser(prog="python -m drivefuture_jax.data.cache", description=__doc__)
-  parser.add_argument("--split", required=True, help="split name or split YAML path")
-  parser.add_argument("--config", required=True, help="config file, e.g. configs/demo.py")
-  parser.add_argument("--cache-dir", default=None, help="default: config data.cache_dir")
-  parser.add_argument("--workers", type=int, default=None, help="default: data.cache_workers")
-  parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-  args, rest = parser.parse_known_args(argv)
-  overrides = []
-  for item in rest:
-    if not item.startswith("--config."):
-      parser.error(f"unknown argument {item!r} (overrides are --config.a.b=value)")
-    overrides.append(item[len("--config.") :])
-  config = load_config(args.config, overrides)
-  cache_dir = args.cache_dir or config.data.get("cache_dir") or None
-  workers = args.workers if args.workers is not None else int(config.data.get("cache_workers", 0))
-  try:
-    report = build_cache(args.split, config, cache_dir, workers, progress=not args.no_progress)
-  except NavsimDataError as e:
-    print(f"error: {e}", file=sys.stderr)
-    return 1
-  print(report.summary())
-  return 0
-
-
-if __name__ == "__main__":
-  sys.exit(main())

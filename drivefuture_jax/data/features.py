@@ -42,6 +42,7 @@ import numpy as np
 import shapely
 from PIL import Image, ImageDraw, UnidentifiedImageError
 
+from drivefuture_jax import paper
 from drivefuture_jax.data.navsim import Annotations, SensorFileError
 from drivefuture_jax.data.scenes import Scene
 from drivefuture_jax.geometry import box_corners, global_to_local_points
@@ -49,14 +50,14 @@ from drivefuture_jax.geometry import box_corners, global_to_local_points
 FEATURE_VERSION = 1
 """Bumped whenever the way features are computed changes; part of the settings hash."""
 
-FRONT_CAMERAS = ("CAM_L0", "CAM_F0", "CAM_R0")
-REAR_CAMERAS = ("CAM_L2", "CAM_B0", "CAM_R2")
+FRONT_CAMERAS = paper.FRONT_CAMERAS
+REAR_CAMERAS = paper.REAR_CAMERAS
 SIDE_CROPPED_CAMERAS = frozenset({"CAM_L0", "CAM_R0", "CAM_L1", "CAM_R1", "CAM_L2", "CAM_R2"})
 """Cameras TransFuser also crops at the left and right (the side views); F0 and B0 keep their
 full width."""
 
-TRANSFUSER_CROP_TOP_BOTTOM = 28 / 1080
-TRANSFUSER_CROP_SIDES = 416 / 1920
+TRANSFUSER_CROP_TOP_BOTTOM = paper.CROP_TOP_BOTTOM
+TRANSFUSER_CROP_SIDES = paper.CROP_SIDES
 
 BEV_BACKGROUND, BEV_ROAD, BEV_WALKWAY, BEV_CENTERLINE = 0, 1, 2, 3
 BEV_STATIC_OBJECT, BEV_VEHICLE, BEV_PEDESTRIAN = 4, 5, 6
@@ -122,16 +123,16 @@ class FeatureSettings:
       domain) when the panorama is shrunk at least that much anyway.
   """
 
-  image_size: tuple[int, int] = (512, 2048)
+  image_size: tuple[int, int] = paper.IMAGE_SIZE
   crop_top_bottom: float = TRANSFUSER_CROP_TOP_BOTTOM
   crop_sides: float = TRANSFUSER_CROP_SIDES
   front_cameras: tuple[str, ...] = FRONT_CAMERAS
   rear_cameras: tuple[str, ...] = REAR_CAMERAS
   history_offset: int = 1
-  future_frame_offset: int = 3
-  num_poses: int = 8
-  bev_size: tuple[int, int] = (128, 256)
-  bev_pixel_size: float = 0.25
+  future_frame_offset: int = paper.FUTURE_FRAME_OFFSET
+  num_poses: int = paper.HORIZON
+  bev_size: tuple[int, int] = paper.BEV_SIZE
+  bev_pixel_size: float = paper.BEV_PIXEL_SIZE
   map_radius: float = 32.0
   num_agents: int = 30
   agent_range: float = 32.0
@@ -165,36 +166,6 @@ class FeatureSettings:
     if not 1 <= int(self.jpeg_quality) <= 95:
       raise ValueError(f"FeatureSettings.jpeg_quality must be in 1..95, got {self.jpeg_quality}")
     object.__setattr__(self, "jpeg_quality", int(self.jpeg_quality))
-
-  @classmethod
-  def from_config(cls, config: Any) -> FeatureSettings:
-    """Settings of a `get_config()` config (`model.*` sizes, `data.*` feature fields).
-
-    Args:
-      config: a config from `configs/navtrain.py` or `configs/demo.py`.
-
-    Returns:
-      The settings; `data` fields the config lacks keep their defaults.
-    """
-    m, d = config.model, config.data
-    optional = {
-      "crop_top_bottom": "crop_top_bottom",
-      "crop_sides": "crop_sides",
-      "front_cameras": "front_cameras",
-      "rear_cameras": "rear_cameras",
-      "bev_pixel_size": "bev_pixel_size",
-      "num_agents": "num_agents",
-      "jpeg_quality": "jpeg_quality",
-      "allow_missing_history": "allow_missing_history",
-    }
-    kwargs = {key: d[field] for key, field in optional.items() if field in d}
-    return cls(
-      image_size=tuple(m.image_size),
-      bev_size=tuple(m.bev_size),
-      future_frame_offset=int(m.future_frame_offset),
-      num_poses=int(m.horizon),
-      **kwargs,
-    )
 
   def to_dict(self) -> dict[str, Any]:
     """JSON-ready settings (tuples as lists) with the feature version."""

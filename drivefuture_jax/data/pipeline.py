@@ -10,8 +10,8 @@ cache entries --(shard by JAX process)--> shuffle(seed, reshuffled each epoch)
 `BatchIterator` moves their batches onto devices with a `jax.sharding.Sharding` (the batch axis
 on the mesh's `data` axis) and saves and restores its position, so a resumed run sees exactly
 the batch it would have seen next. The training batch is a dict whose keys are the fields of
-`drivefuture_jax.training.loss.Batch` plus `token` ((B,) str, kept on the host); evaluation batches add
-`valid` (B,) bool, false on padding.
+`drivefuture_jax.training.loss.Batch` plus `token` ((B,) str, kept on the host); evaluation
+batches add `valid` (B,) bool, false on padding.
 
 Multi-host: every process reads `1 / process_count` of the tokens and builds its part of the
 global batch (`jax.make_array_from_process_local_data`); all processes see the same number of

@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from drivefuture_jax import paper
 from drivefuture_jax.data.navsim import NavsimDataError, NavsimPaths
 from drivefuture_jax.data.splits import Split, resolve_split
 from drivefuture_jax.progress import progress_bar
@@ -180,7 +181,11 @@ NAVTRAIN = "navtrain"
 """`data.traj_stats` value that asks for navtrain's statistics (`NAVTRAIN_STATS`) by name."""
 
 NAVTRAIN_STATS = TrajectoryStats(
-  mean=(2.9502, 0.0607), std=(4.5253, 5.0728), num_scenes=0, split=NAVTRAIN, num_poses=8
+  mean=paper.NAVTRAIN_TRAJ_MEAN,
+  std=paper.NAVTRAIN_TRAJ_STD,
+  num_scenes=0,
+  split=NAVTRAIN,
+  num_poses=paper.HORIZON,
 )
 """navtrain's per-step (dx, dy) statistics, for a model that must match navtrain's."""
 

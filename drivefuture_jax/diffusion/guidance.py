@@ -21,6 +21,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from drivefuture_jax import paper
+
 Array = jax.Array
 
 
@@ -40,10 +42,10 @@ class GuidanceSchedule(Protocol):
 class PFGSchedule:
   """Guidance weight schedule of PFG; the paper's defaults (1.5, 0.7) and (2.5, 0.3)."""
 
-  w_kin_max: float = 1.5
-  rho: float = 0.7
-  w_tw_max: float = 2.5
-  nu: float = 0.3
+  w_kin_max: float = paper.W_KIN_MAX
+  rho: float = paper.RHO
+  w_tw_max: float = paper.W_TW_MAX
+  nu: float = paper.NU
 
   def __post_init__(self):
     if not 0.0 < self.rho <= 1.0:

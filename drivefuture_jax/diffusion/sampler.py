@@ -33,6 +33,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx, struct
 
+from drivefuture_jax import paper
 from drivefuture_jax.diffusion.guidance import PFGSchedule, StepWeights, step_weights
 from drivefuture_jax.diffusion.schedules import DDPMSchedule
 from drivefuture_jax.models.drivefuture import DriveFuture
@@ -112,8 +113,8 @@ class SamplerConfig:
     trace: also return a `SamplerTrace` of every step.
   """
 
-  num_proposals: int = 100
-  num_steps: int = 100
+  num_proposals: int = paper.NUM_PROPOSALS
+  num_steps: int = paper.NUM_TRAIN_TIMESTEPS
   stepper: Stepper = dataclasses.field(default_factory=DDPMStep)
   use_dspcfg: bool = True
   use_kinematic_extrap: bool = True
@@ -150,6 +151,17 @@ class SamplerTrace:
   w_kin: Array
   w_tw: Array
 
+  def trajectories(self, traj_mean, traj_std, *, source: str = "x0") -> Array:
+    """(S, B, P, T, 3) poses after every step: Tweedie's estimates ("x0") or the samples.
+
+    Args:
+      traj_mean, traj_std: the model's action normalisation (`DriveFuture.traj_mean/std`).
+      source: "x0" (what the Tweedie branch conditions on) or "sample" (the noisy a_s).
+    """
+    if source not in ("x0", "sample"):
+      raise ValueError(f"source must be 'x0' or 'sample', got {source!r}")
+    return action_to_trajectory(self.x0 if source == "x0" else self.actions, traj_mean, traj_std)
+
 
 @struct.dataclass
 class SamplerOutput:
@@ -168,20 +180,6 @@ class SamplerOutput:
   selected_index: Array
   actions: Array
   trace: SamplerTrace | None = None
-
-
-def sampler_config_from_config(config) -> SamplerConfig:
-  """SamplerConfig from a config's `sampler` section."""
-  s = config.sampler
-  return SamplerConfig(
-    num_proposals=s.num_proposals,
-    num_steps=s.num_steps,
-    stepper=stepper_from_name(s.method),
-    use_dspcfg=s.use_dspcfg,
-    use_kinematic_extrap=s.use_kinematic_extrap,
-    guidance=PFGSchedule(w_kin_max=s.w_kin_max, rho=s.rho, w_tw_max=s.w_tw_max, nu=s.nu),
-    selection=s.selection,
-  )
 
 
 def select_medoid(trajectories: Array) -> Array:

@@ -17,6 +17,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from drivefuture_jax import paper
+
 Array = jax.Array
 
 
@@ -44,8 +46,8 @@ class DDPMSchedule:
     clip_range: the clip bound.
   """
 
-  num_train_timesteps: int = 100
-  beta_schedule: str = "squaredcos_cap_v2"
+  num_train_timesteps: int = paper.NUM_TRAIN_TIMESTEPS
+  beta_schedule: str = paper.BETA_SCHEDULE
   beta_start: float = 1e-4
   beta_end: float = 0.02
   clip_sample: bool = True

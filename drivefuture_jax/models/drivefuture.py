@@ -2,19 +2,20 @@
 future alignment adapter and the future-conditioned DiT planner, as one NNX module.
 
 The module only holds parameters; training (`drivefuture_jax.training.loss`) and sampling
-(`drivefuture_jax.diffusion.sampler`) are pure functions that call its methods. `model_from_config`
-is the one place that maps a config section to constructor arguments.
+(`drivefuture_jax.diffusion.sampler`) are pure functions that call its methods. Its keyword
+arguments are the paper's sizes and switches (`drivefuture_jax.runs.build.model_kwargs` maps a
+config's `model` section onto them).
 """
 
 from __future__ import annotations
 
-import inspect
 from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from drivefuture_jax import paper
 from drivefuture_jax.models.adapter import FutureAlignmentAdapter
 from drivefuture_jax.models.backbones import make_backbone
 from drivefuture_jax.models.bev_encoder import BEVEncoder, BEVSemanticHead
@@ -24,8 +25,6 @@ from drivefuture_jax.models.trajectory_tokenizer import TrajectoryTokenizer
 
 Array = jax.Array
 
-DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
-
 
 class DriveFuture(nnx.Module):
   """Future-aware latent world model planner (paper Fig. 2)."""
@@ -33,28 +32,28 @@ class DriveFuture(nnx.Module):
   def __init__(
     self,
     *,
-    backbone: str = "vovnet99",
+    backbone: str = paper.BACKBONE,
     backbone_width: int = 32,
     backbone_norm: str = "frozen_bn",
-    num_frames: int = 2,
-    num_views: int = 2,
-    anchor_grid: Sequence[int] = (16, 64),
-    bev_grid: Sequence[int] = (8, 8),
-    bev_layers: int = 2,
-    d_model: int = 256,
-    num_heads: int = 8,
-    ffn_dim: int = 1024,
-    status_dim: int = 8,
-    bev_classes: int = 7,
-    bev_size: Sequence[int] = (128, 256),
-    horizon: int = 8,
-    traj_mean: Sequence[float] = (2.9502, 0.0607),
-    traj_std: Sequence[float] = (4.5253, 5.0728),
-    wm_queries: int = 16,
-    wm_layers: int = 4,
-    wm_ffn_dim: int = 2048,
-    dit_layers: int = 5,
-    dit_heads: int = 8,
+    num_frames: int = paper.NUM_FRAMES,
+    num_views: int = paper.NUM_VIEWS,
+    anchor_grid: Sequence[int] = paper.ANCHOR_GRID,
+    bev_grid: Sequence[int] = paper.BEV_GRID,
+    bev_layers: int = paper.BEV_LAYERS,
+    d_model: int = paper.D_MODEL,
+    num_heads: int = paper.NUM_HEADS,
+    ffn_dim: int = paper.FFN_DIM,
+    status_dim: int = paper.STATUS_DIM,
+    bev_classes: int = paper.BEV_CLASSES,
+    bev_size: Sequence[int] = paper.BEV_SIZE,
+    horizon: int = paper.HORIZON,
+    traj_mean: Sequence[float] = paper.NAVTRAIN_TRAJ_MEAN,
+    traj_std: Sequence[float] = paper.NAVTRAIN_TRAJ_STD,
+    wm_queries: int = paper.WM_QUERIES,
+    wm_layers: int = paper.WM_LAYERS,
+    wm_ffn_dim: int = paper.WM_FFN_DIM,
+    dit_layers: int = paper.DIT_LAYERS,
+    dit_heads: int = paper.DIT_HEADS,
     action_tokens: str = "single",
     use_wm: bool = True,
     use_wm_to_dit: bool = True,
@@ -140,27 +139,6 @@ class DriveFuture(nnx.Module):
     return self.encoder.bev_tokens(future_images[:, None])
 
 
-def model_kwargs_from_config(model_config) -> dict:
-  """Constructor arguments of `DriveFuture` from a config's `model` section.
-
-  Every keyword of `DriveFuture.__init__` present in the section is passed (sequences as
-  tuples, `dtype` by name); keywords the section lacks keep their defaults.
-  """
-  kwargs = {}
-  for name in inspect.signature(DriveFuture.__init__).parameters:
-    if name in ("self", "rngs") or name not in model_config:
-      continue
-    value = model_config[name]
-    if name == "dtype":
-      if value not in DTYPES:
-        raise ValueError(f"model.dtype must be one of {sorted(DTYPES)}, got {value!r}")
-      value = DTYPES[value]
-    elif isinstance(value, list | tuple):
-      value = tuple(value)
-    kwargs[name] = value
-  return kwargs
-
-
 def build_model(*, seed: int = 0, **kwargs) -> DriveFuture:
   """Builds `DriveFuture(**kwargs)` with its initialisers compiled as one XLA program.
 
@@ -173,8 +151,3 @@ def build_model(*, seed: int = 0, **kwargs) -> DriveFuture:
   graphdef, _ = nnx.split(nnx.eval_shape(make))
   params = jax.jit(lambda: nnx.split(make())[1])()
   return nnx.merge(graphdef, params)
-
-
-def model_from_config(model_config, *, seed: int = 0) -> DriveFuture:
-  """Builds the model described by a config's `model` section."""
-  return build_model(seed=seed, **model_kwargs_from_config(model_config))

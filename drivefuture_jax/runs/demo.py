@@ -19,9 +19,17 @@ import os
 import pathlib
 import time
 
-from drivefuture_jax.runs.configs import load_config
+from matplotlib.figure import Figure
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
+from drivefuture_jax import viz
+from drivefuture_jax.data.synthetic import generate
+from drivefuture_jax.runs import build
+from drivefuture_jax.runs.configs import apply_override, load_config, load_run_config
+from drivefuture_jax.runs.evaluation import evaluate_planner
+from drivefuture_jax.runs.training import train
+from drivefuture_jax.training.compile_cache import enable_compilation_cache
+from drivefuture_jax.training.logging import read_metrics
+
 COLUMNS = [
   ("no_at_fault_collisions", "NC"),
   ("drivable_area_compliance", "DAC"),
@@ -42,11 +50,6 @@ def _log(msg: str) -> None:
 
 def run_demo(out: pathlib.Path, *, logs: int, epochs: int, seed: int, overrides=()) -> pathlib.Path:
   """Runs every step and returns the report's path."""
-  from drivefuture_jax.data.synthetic import generate
-  from drivefuture_jax.runs.evaluation import evaluate
-  from drivefuture_jax.training.compile_cache import enable_compilation_cache
-  from drivefuture_jax.training.loop import train
-
   out = out.resolve()
   world = out / "world"
   enable_compilation_cache()
@@ -59,7 +62,7 @@ def run_demo(out: pathlib.Path, *, logs: int, epochs: int, seed: int, overrides=
     NUPLAN_MAPS_ROOT=str(world / "maps"),
     NAVSIM_EXP_ROOT=str(world / "exp"),
   )
-  config = load_config(ROOT / "configs" / "demo.py", [f"train.epochs={epochs}", *overrides])
+  config = load_config("configs/demo.py", [f"train.epochs={epochs}", *overrides])
   workdir = out / "train"
   _log(f"2/4 training configs/demo.py for {epochs} epochs in {workdir}")
   train(config, workdir)
@@ -75,15 +78,11 @@ def run_demo(out: pathlib.Path, *, logs: int, epochs: int, seed: int, overrides=
     _log(f"3/4 evaluating {name} on synthetic_test ({i + 1}/{len(runs)})")
     slug = name.split(" (")[0].replace(", ", "_").replace(" ", "_").lower()
     if "workdir" in run:
-      from drivefuture_jax.runs.evaluation import load_config_json
-
-      cfg = load_config_json(workdir)
+      cfg = load_run_config(workdir)
       for item in run["config"] or ():
         key, _, raw = item.partition("=")
-        from drivefuture_jax.runs.configs import apply_override
-
         apply_override(cfg, key, raw)
-      summaries[name] = evaluate(
+      summaries[name] = evaluate_planner(
         cfg,
         "synthetic_test",
         out / "eval" / slug,
@@ -91,7 +90,7 @@ def run_demo(out: pathlib.Path, *, logs: int, epochs: int, seed: int, overrides=
         num_plots=3 if run["config"] is None else 0,
       )
     else:
-      summaries[name] = evaluate(
+      summaries[name] = evaluate_planner(
         config, "synthetic_test", out / "eval" / slug, baseline=run["baseline"], num_plots=0
       )
   _log("4/4 writing the report")
@@ -104,19 +103,11 @@ def write_report(
   out: pathlib.Path, summaries: dict, workdir: pathlib.Path, config, *, seconds: float
 ) -> pathlib.Path:
   """report.md: the score table, the training curve, the guidance schedule and BEV plots."""
-  import matplotlib
-
-  matplotlib.use("Agg")
-  import matplotlib.pyplot as plt
-
-  from drivefuture_jax import viz
-  from drivefuture_jax.diffusion.sampler import sampler_config_from_config
-  from drivefuture_jax.training.logging import read_metrics
-
   figs = out / "figures"
   figs.mkdir(parents=True, exist_ok=True)
   records = read_metrics(workdir)
-  fig, ax = plt.subplots(figsize=(6, 3.2))
+  fig = Figure(figsize=(6, 3.2))
+  ax = fig.subplots()
   steps = [r["step"] for r in records]
   for key in ("plan", "bev"):
     ax.plot(steps, [r[key] for r in records], label=f"L_{key}")
@@ -126,10 +117,8 @@ def write_report(
   ax.set_title("training losses")
   fig.tight_layout()
   fig.savefig(figs / "training.png", dpi=110)
-  plt.close(fig)
-  fig = viz.plot_guidance_schedule(sampler_config_from_config(config).guidance)
+  fig = viz.plot_guidance_schedule(build.guidance_schedule(config))
   fig.savefig(figs / "guidance_schedule.png", dpi=110)
-  plt.close(fig)
 
   lines = [
     "# DriveFuture demo on the synthetic world",

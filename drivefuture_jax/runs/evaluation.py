@@ -31,20 +31,23 @@ import ml_collections
 import numpy as np
 from flax import nnx
 
-from drivefuture_jax.diffusion.sampler import make_sample_fn, sampler_config_from_config
-from drivefuture_jax.models.drivefuture import DriveFuture, model_kwargs_from_config
+from drivefuture_jax import viz
+from drivefuture_jax.data import pipeline
+from drivefuture_jax.data.navsim import NavsimPaths
+from drivefuture_jax.data.splits import resolve_split
+from drivefuture_jax.diffusion.sampler import make_sample_fn
+from drivefuture_jax.metrics.pdm import caching, scorer
+from drivefuture_jax.metrics.pdm.split_scoring import METRICS, score_predictions
+from drivefuture_jax.metrics.submission import write_submission
+from drivefuture_jax.models.drivefuture import DriveFuture
 from drivefuture_jax.models.trajectory_tokenizer import kinematic_rollout
 from drivefuture_jax.progress import progress_bar
+from drivefuture_jax.runs import build
+from drivefuture_jax.runs.cache import open_feature_cache
+from drivefuture_jax.runs.configs import load_run_config
 from drivefuture_jax.training import mesh as mesh_lib
-from drivefuture_jax.training.checkpointing import (
-  Checkpointer,
-  CheckpointError,
-  abstract_like,
-  check_config_matches,
-)
-from drivefuture_jax.training.loop import diffusion_schedule_from_config, open_feature_cache
-from drivefuture_jax.training.optimizer import make_optimizer
-from drivefuture_jax.training.state import TrainState
+from drivefuture_jax.training.checkpointing import CheckpointError, check_config_matches
+from drivefuture_jax.training.loop import restore_params
 
 BASELINES = ("constant_velocity", "kinematic", "human")
 
@@ -56,16 +59,6 @@ class LoadedModel:
   config: ml_collections.ConfigDict
   workdir: pathlib.Path
   step: int
-
-
-def load_config_json(workdir: str | os.PathLike) -> ml_collections.ConfigDict:
-  path = pathlib.Path(workdir) / "config.json"
-  if not path.is_file():
-    raise CheckpointError(
-      f"{path} not found: {workdir} is not a training workdir (train.py writes "
-      "config.json there); pass --workdir of a run or --config"
-    )
-  return ml_collections.ConfigDict(json.loads(path.read_text()))
 
 
 def resolve_checkpoint(workdir=None, checkpoint=None) -> tuple[pathlib.Path, int | None]:
@@ -102,38 +95,21 @@ def load_trained_model(
     use_ema: take the EMA parameters when the run kept them.
   """
   run, step = resolve_checkpoint(workdir, checkpoint)
-  saved = load_config_json(run)
+  saved = load_run_config(run)
   if config is None:
     config = saved
   else:
     config = copy.deepcopy(config)
-    with config.unlocked():
-      config.model.traj_mean = tuple(saved.model.traj_mean)
-      config.model.traj_std = tuple(saved.model.traj_std)
-    check_config_matches(run, config)
-  kwargs = model_kwargs_from_config(config.model)
-  abstract_model = nnx.eval_shape(lambda: DriveFuture(**kwargs, rngs=nnx.Rngs(0)))
-  graphdef, abstract_params = nnx.split(abstract_model)
-  t = config.train
-  optimizer, _ = make_optimizer(
-    learning_rate=t.learning_rate,
-    name=t.get("optimizer", "adam"),
-    grad_clip=t.grad_clip,
-    grad_accum=t.grad_accum,
-    warmup_steps=t.warmup_steps,
-    cosine_decay=t.cosine_decay,
+    config.model.traj_mean = tuple(saved.model.traj_mean)
+    config.model.traj_std = tuple(saved.model.traj_std)
+    check_config_matches(run, build.record(config))
+  kwargs = build.model_kwargs(config)
+  graphdef, abstract_params = nnx.split(
+    nnx.eval_shape(lambda: DriveFuture(**kwargs, rngs=nnx.Rngs(0)))
   )
-  abstract_state = jax.eval_shape(
-    lambda p: TrainState.create(p, optimizer, seed=0, ema=t.ema_decay > 0), abstract_params
+  params, step = restore_params(
+    run, abstract_params, build.train_settings(config), step=step, use_ema=use_ema
   )
-  mesh = mesh_lib.make_mesh()
-  checkpointer = Checkpointer(run)
-  try:
-    step = checkpointer.latest_step() if step is None else step
-    state, _ = checkpointer.restore(abstract_like(abstract_state, mesh_lib.replicated(mesh)), step)
-  finally:
-    checkpointer.close()
-  params = state.ema_params if (use_ema and state.ema_params) else state.params
   return LoadedModel(graphdef, params, config, run, int(step))
 
 
@@ -192,8 +168,6 @@ def plan_split(
   Batches already in `output/proposals_parts/` are not planned again. Writes
   `output/proposals.npz` and returns it as a dict.
   """
-  from drivefuture_jax.data import pipeline
-
   parts = _parts_dir(output)
   parts.mkdir(parents=True, exist_ok=True)
   mesh = mesh_lib.make_mesh()
@@ -225,9 +199,10 @@ def plan_split(
 
 def model_planner(loaded: LoadedModel, config):
   """`plan_batch` for a trained model: the PFG sampler on a batch of features."""
-  schedule = diffusion_schedule_from_config(loaded.config)
   sample = make_sample_fn(
-    loaded.graphdef, schedule=schedule, config=sampler_config_from_config(config)
+    loaded.graphdef,
+    schedule=build.diffusion_schedule(loaded.config),
+    config=build.sampler_config(config),
   )
 
   def plan_batch(batch):
@@ -251,7 +226,7 @@ def baseline_planner(name: str):
   return plan_batch
 
 
-def evaluate(
+def evaluate_planner(
   config,
   split: str,
   output: str | os.PathLike,
@@ -288,8 +263,6 @@ def evaluate(
   Returns:
     The summary (also in summary.json), with "planner" and "outputs" added.
   """
-  from drivefuture_jax.metrics.pdm.split_scoring import score_predictions
-
   output = pathlib.Path(output)
   output.mkdir(parents=True, exist_ok=True)
   if baseline is not None:
@@ -363,9 +336,6 @@ def check_output_identity(output: pathlib.Path, identity: dict) -> None:
 
 def write_submission_file(path, split, predictions, *, team=None) -> None:
   """submission.pkl: v1/v2 one-stage format, or the two-stage format for two-stage splits."""
-  from drivefuture_jax.data.splits import resolve_split
-  from drivefuture_jax.metrics.submission import write_submission
-
   team = dict(
     team
     or {
@@ -391,13 +361,6 @@ def write_plots(folder, cache, planned, *, split, metric, num_plots: int) -> lis
   """BEV plots of the first `num_plots` tokens, proposals coloured by their PDM score."""
   if num_plots <= 0:
     return []
-  import matplotlib
-
-  matplotlib.use("Agg")
-  import matplotlib.pyplot as plt
-
-  from drivefuture_jax import viz
-
   folder = pathlib.Path(folder)
   folder.mkdir(parents=True, exist_ok=True)
   scores = proposal_scores(split, planned, metric=metric, tokens=planned["tokens"][:num_plots])
@@ -414,18 +377,12 @@ def write_plots(folder, cache, planned, *, split, metric, num_plots: int) -> lis
     )
     path = folder / f"{token}.png"
     fig.savefig(path, dpi=110)
-    plt.close(fig)
     written.append(path)
   return written
 
 
 def proposal_scores(split, planned, *, metric: str, tokens) -> dict[str, np.ndarray]:
   """PDM score of every proposal of the given tokens (one vectorized call per scene)."""
-  from drivefuture_jax.data.navsim import NavsimPaths
-  from drivefuture_jax.data.splits import resolve_split
-  from drivefuture_jax.metrics.pdm import caching, scorer
-  from drivefuture_jax.metrics.pdm.split_scoring import METRICS
-
   version = METRICS[metric]
   paths = NavsimPaths.from_env()
   resolved = resolve_split(split, paths) if isinstance(split, str | os.PathLike) else split

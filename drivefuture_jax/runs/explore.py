@@ -34,18 +34,34 @@ import ml_collections
 import numpy as np
 from flax import nnx
 
+from drivefuture_jax.data import maps
+from drivefuture_jax.data.features import compute_features
+from drivefuture_jax.data.navsim import NavsimPaths
+from drivefuture_jax.data.splits import resolve_split
+from drivefuture_jax.data.synthetic import generate
 from drivefuture_jax.diffusion.guidance import PFGSchedule, step_weights
 from drivefuture_jax.diffusion.sampler import (
   SamplerConfig,
   SamplerOutput,
   make_sample_fn,
-  sampler_config_from_config,
   stepper_from_name,
 )
 from drivefuture_jax.diffusion.schedules import DDPMSchedule
-from drivefuture_jax.training.loop import diffusion_schedule_from_config
+from drivefuture_jax.metrics.pdm import caching, scorer
+from drivefuture_jax.models.trajectory_tokenizer import kinematic_rollout
+from drivefuture_jax.runs import build
+from drivefuture_jax.runs import evaluation as run_evaluation
+from drivefuture_jax.runs.configs import config_file, load_config
+from drivefuture_jax.runs.training import train
 
-REPO_ROOT = pathlib.Path(__file__).resolve().parents[2]
+
+def _project_root() -> pathlib.Path:
+  """The checkout this package runs from, or the working directory for an installed package."""
+  root = pathlib.Path(__file__).resolve().parents[2]
+  return root if (root / "pyproject.toml").is_file() else pathlib.Path.cwd()
+
+
+REPO_ROOT = _project_root()
 ENV_PREFIX = "DRIVEFUTURE_"
 
 Array = jax.Array
@@ -117,6 +133,11 @@ class ExploreSettings:
     p = pathlib.Path(value).expanduser()
     return p if p.is_absolute() else REPO_ROOT / p
 
+  def config_path(self) -> pathlib.Path:
+    """The config file: relative to the project root, else the shipped one of that name."""
+    path = self.path(self.config)
+    return path if path.is_file() else config_file(self.config)
+
 
 # ---------------------------------------------------------------------------------------------
 # World
@@ -137,10 +158,6 @@ def prepare_world(settings: ExploreSettings, *, image_size: tuple[int, int] = (2
   Returns:
     `NavsimPaths` of the world.
   """
-  from drivefuture_jax.data import maps
-  from drivefuture_jax.data.navsim import NavsimPaths
-  from drivefuture_jax.data.synthetic import generate
-
   if settings.world:
     root = settings.path(settings.world)
   elif _is_world(REPO_ROOT / "runs" / "demo" / "world"):
@@ -201,11 +218,11 @@ class Planner:
   @property
   def schedule(self) -> PFGSchedule:
     """The config's PFG weight schedule (the paper's defaults in configs/)."""
-    return sampler_config_from_config(self.config).guidance
+    return build.guidance_schedule(self.config)
 
   @property
   def diffusion(self) -> DDPMSchedule:
-    return diffusion_schedule_from_config(self.config)
+    return build.diffusion_schedule(self.config)
 
   @property
   def traj_mean(self) -> tuple[float, float]:
@@ -245,9 +262,7 @@ def load_trained_model(workdir: str | os.PathLike, config=None, *, use_ema: bool
   Raises:
     CheckpointError: no run or checkpoint there, or one that does not match the config.
   """
-  from drivefuture_jax.runs.evaluation import load_trained_model as load
-
-  loaded = load(workdir, config=config, use_ema=use_ema)
+  loaded = run_evaluation.load_trained_model(workdir, config=config, use_ema=use_ema)
   source = f"checkpoint {loaded.workdir} step {loaded.step}"
   return Planner(loaded.graphdef, loaded.params, loaded.config, source, loaded.step)
 
@@ -267,16 +282,11 @@ def load_planner(settings: ExploreSettings) -> Planner:
   Returns:
     The planner; `source` says which of the three it is.
   """
-  from drivefuture_jax.runs.configs import load_config
-  from drivefuture_jax.models.drivefuture import model_from_config
-
   workdir = settings.path(settings.workdir)
   if _has_checkpoint(workdir):
     return load_trained_model(workdir)
-  config = load_config(settings.path(settings.config))
+  config = load_config(settings.config_path())
   if settings.train_steps > 0:
-    from drivefuture_jax.training.loop import train
-
     run_dir = pathlib.Path(tempfile.mkdtemp(prefix="drivefuture_run_"))
     train(config, run_dir, progress=False, max_steps=settings.train_steps)
     planner = load_trained_model(run_dir, config)
@@ -285,7 +295,7 @@ def load_planner(settings: ExploreSettings) -> Planner:
       f"({run_dir})"
     )
     return planner
-  graphdef, params = nnx.split(model_from_config(config.model, seed=config.seed))
+  graphdef, params = nnx.split(build.build_model(config))
   return Planner(
     graphdef,
     params,
@@ -300,8 +310,6 @@ def load_planner(settings: ExploreSettings) -> Planner:
 
 def open_split(name: str, paths=None):
   """(Split, SceneLoader with sensors) of a split name."""
-  from drivefuture_jax.data.splits import resolve_split
-
   split = resolve_split(name, paths)
   return split, split.scene_loader(paths)
 
@@ -336,12 +344,11 @@ def scene_features(scenes: Sequence[Any], config, paths=None) -> list[dict]:
     config: the model's config (image, BEV and agent settings).
     paths: data roots for the maps (default: the environment).
   """
-  from drivefuture_jax.data.features import FeatureSettings, compute_features
-  from drivefuture_jax.data.maps import get_map
-
-  settings = FeatureSettings.from_config(config)
+  settings = build.feature_settings(config)
   maps_root = None if paths is None else paths.nuplan_maps_root
-  return [compute_features(s, get_map(s.metadata.map_name, maps_root), settings) for s in scenes]
+  return [
+    compute_features(s, maps.get_map(s.metadata.map_name, maps_root), settings) for s in scenes
+  ]
 
 
 def stack_features(features: Sequence[Mapping[str, Any]]) -> dict[str, np.ndarray]:
@@ -353,8 +360,6 @@ def stack_features(features: Sequence[Mapping[str, Any]]) -> dict[str, np.ndarra
 
 def kinematic_rollouts(batch: Mapping[str, Any], horizon: int = 8) -> np.ndarray:
   """(B, T, 3) constant-acceleration rollouts tau^kin of a batch's `ego_motion` (B, 4)."""
-  from drivefuture_jax.models.trajectory_tokenizer import kinematic_rollout
-
   motion = jnp.asarray(batch["ego_motion"], jnp.float32)
   return np.asarray(kinematic_rollout(motion[:, :2], motion[:, 2:], horizon=horizon))
 
@@ -474,6 +479,32 @@ def panels(
   return out
 
 
+def denoising_trace(
+  planner: Planner, output: SamplerOutput, scene_index: int = 0, *, source: str = "x0"
+) -> dict[str, Any]:
+  """One scene's trace as `plots.plot_denoising_trace` takes it (arrays only).
+
+  Args:
+    planner: the planner that sampled (its action normalisation).
+    output: a sampler output with a trace (`sample_with_schedule` keeps one).
+    scene_index: which of the B scenes.
+    source: "x0" (Tweedie's estimates) or "sample" (the noisy samples).
+
+  Returns:
+    `trajectories` (S, P, T, 3), `w_kin` and `w_tw` (S,), `label` and `title`.
+  """
+  if output.trace is None:
+    raise ValueError("the sampler output has no trace; sample with trace=True")
+  trajs = output.trace.trajectories(planner.traj_mean, planner.traj_std, source=source)
+  return {
+    "trajectories": np.asarray(trajs)[:, scene_index],
+    "w_kin": np.asarray(output.trace.w_kin),
+    "w_tw": np.asarray(output.trace.w_tw),
+    "label": "Tweedie estimates" if source == "x0" else "samples",
+    "title": f"denoising trace, scene {scene_index}",
+  }
+
+
 # ---------------------------------------------------------------------------------------------
 # PDM scores
 
@@ -484,7 +515,6 @@ def metric_caches(loader, tokens: Sequence[str], *, version: str = "v2", paths=N
   Raises:
     ValueError: a token's cache cannot be built (the reason is named).
   """
-  from drivefuture_jax.metrics.pdm import caching
 
   report = caching.build_metric_caches(
     loader, version=version, paths=paths, tokens=list(tokens), progress=False
@@ -507,7 +537,6 @@ def score_proposals(
   Returns:
     column name -> (B, P) array (NAVSIM's column names, e.g. "score", "ego_progress").
   """
-  from drivefuture_jax.metrics.pdm import scorer
 
   proposals = np.asarray(proposals, np.float64)
   if proposals.ndim != 4 or proposals.shape[0] != len(caches):

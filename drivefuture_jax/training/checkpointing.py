@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import pathlib
+from collections.abc import Mapping
 
 import jax
 import orbax.checkpoint as ocp
@@ -81,19 +82,28 @@ def abstract_like(tree, shardings=None):
   return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=shardings), tree)
 
 
-def save_config_json(workdir: pathlib.Path, config) -> pathlib.Path:
+def save_config_json(workdir: pathlib.Path, record: Mapping) -> pathlib.Path:
+  """Writes a run's configuration (JSON-ready data) to `<workdir>/config.json`."""
   path = pathlib.Path(workdir) / "config.json"
-  path.write_text(config.to_json_best_effort(indent=2, sort_keys=True))
+  path.write_text(json.dumps(record, indent=2, sort_keys=True) + "\n")
   return path
 
 
-def check_config_matches(workdir: pathlib.Path, config, sections=("model", "diffusion")) -> None:
-  """Refuses to resume or evaluate a workdir trained with another model or diffusion config."""
+def check_config_matches(
+  workdir: pathlib.Path, record: Mapping, sections=("model", "diffusion")
+) -> None:
+  """Refuses to resume or evaluate a workdir trained with another model or diffusion config.
+
+  Args:
+    workdir: the run's folder; nothing is checked when it has no config.json yet.
+    record: the configuration (JSON-ready data) to compare with the saved one.
+    sections: the top-level sections that must be equal.
+  """
   path = pathlib.Path(workdir) / "config.json"
   if not path.exists():
     return
   saved = json.loads(path.read_text())
-  current = json.loads(config.to_json_best_effort(sort_keys=True))
+  current = json.loads(json.dumps(record, sort_keys=True))
   for section in sections:
     a, b = saved.get(section, {}), current.get(section, {})
     diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))

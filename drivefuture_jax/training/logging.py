@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import pathlib
 import time
+from collections.abc import Mapping
 
 import numpy as np
 
@@ -18,7 +19,7 @@ class MetricLogger:
     *,
     tensorboard: bool = True,
     wandb_project: str = "",
-    config=None,
+    config: Mapping | None = None,
     enabled: bool = True,
   ):
     self.enabled = enabled
@@ -43,7 +44,7 @@ class MetricLogger:
       self._wandb = wandb.init(
         project=wandb_project,
         dir=str(self.workdir),
-        config=config.to_dict() if config is not None else None,
+        config=dict(config) if config is not None else None,
       )
 
   def write(self, step: int, metrics: dict) -> None:

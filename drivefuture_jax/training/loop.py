@@ -1,29 +1,29 @@
-"""The training loop: builds model, optimizer and state on a mesh, resumes from the latest
-checkpoint, runs the jitted step over the input pipeline, logs, checkpoints every epoch and on
-SIGTERM/SIGINT, and stops on a non-finite loss before anything corrupt is saved.
+"""The training loop: builds optimizer and state on a mesh, resumes from the latest checkpoint,
+runs the jitted step over any `TrainData`, logs, checkpoints every epoch and on SIGTERM/SIGINT,
+and stops on a non-finite loss before anything corrupt is saved.
+
+It takes typed settings (`TrainSettings`, `LossConfig`, `DDPMSchedule`) and a model factory;
+`drivefuture_jax.runs.training` builds them from a config and wires the feature-cache pipeline.
 """
 
 from __future__ import annotations
 
 import contextlib
-import copy
 import dataclasses
 import json
 import logging
 import pathlib
 import signal
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from typing import Protocol
 
 import jax
 import numpy as np
 from flax import nnx
 
-from drivefuture_jax.data.stats import resolve_stats
+from drivefuture_jax import paper
 from drivefuture_jax.diffusion.schedules import DDPMSchedule
-from drivefuture_jax.training.loss import loss_config_from_config
-from drivefuture_jax.models.drivefuture import model_from_config
 from drivefuture_jax.progress import progress_bar
 from drivefuture_jax.training import mesh as mesh_lib
 from drivefuture_jax.training.checkpointing import (
@@ -33,7 +33,8 @@ from drivefuture_jax.training.checkpointing import (
   save_config_json,
 )
 from drivefuture_jax.training.logging import MetricLogger
-from drivefuture_jax.training.optimizer import make_optimizer
+from drivefuture_jax.training.loss import LossConfig
+from drivefuture_jax.training.optimizer import OptimizerSettings, make_optimizer
 from drivefuture_jax.training.state import TrainState
 from drivefuture_jax.training.steps import StepConfig, make_train_step
 
@@ -68,14 +69,99 @@ class TrainResult:
   workdir: pathlib.Path
 
 
-def diffusion_schedule_from_config(config) -> DDPMSchedule:
-  d = config.diffusion
-  return DDPMSchedule(
-    num_train_timesteps=d.num_train_timesteps,
-    beta_schedule=d.beta_schedule,
-    clip_sample=d.clip_sample,
-    clip_range=d.clip_range,
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class TrainSettings:
+  """How a run trains (everything of the loop but the model, the objective and the data).
+
+  Attributes:
+    epochs: E, passes over the training split (fractions allowed).
+    batch_size: samples per device per micro-step (the global batch is this times the devices).
+    optimizer: optimizer and gradient accumulation.
+    latent_align_beta, latent_align_e0: LatentAlign alpha(e) = 1 - sigmoid(beta (e - e0 E)).
+    force_alpha_one: ablation switch: alpha = 1 throughout.
+    ema_decay: EMA of the parameters per optimizer update; 0 disables it.
+    seed: initialisation, noise and data order.
+    log_every: micro-steps between metric lines.
+    checkpoint_every_epochs: epochs between checkpoints (and one at the end).
+    checkpoint_keep: checkpoints kept.
+    wandb_project: a Weights & Biases project to log to as well ("" = none).
+  """
+
+  epochs: float
+  batch_size: int
+  optimizer: OptimizerSettings = dataclasses.field(default_factory=OptimizerSettings)
+  latent_align_beta: float = paper.LATENT_ALIGN_BETA
+  latent_align_e0: float = paper.LATENT_ALIGN_E0
+  force_alpha_one: bool = False
+  ema_decay: float = 0.0
+  seed: int = 0
+  log_every: int = 50
+  checkpoint_every_epochs: int = 1
+  checkpoint_keep: int = 3
+  wandb_project: str = ""
+
+  def __post_init__(self):
+    if not self.epochs > 0:
+      raise ValueError(f"train.epochs must be > 0, got {self.epochs}")
+    for name in ("batch_size", "log_every", "checkpoint_every_epochs", "checkpoint_keep"):
+      if getattr(self, name) < 1:
+        raise ValueError(f"train.{name} must be >= 1, got {getattr(self, name)}")
+    if not 0.0 <= self.ema_decay < 1.0:
+      raise ValueError(f"train.ema_decay must be in [0, 1), got {self.ema_decay}")
+
+  def step_config(self, steps_per_epoch: int) -> StepConfig:
+    """The train step's settings for an epoch of `steps_per_epoch` micro-steps."""
+    return StepConfig(
+      steps_per_epoch=steps_per_epoch,
+      total_epochs=self.epochs,
+      latent_align_beta=self.latent_align_beta,
+      latent_align_e0=self.latent_align_e0,
+      force_alpha_one=self.force_alpha_one,
+      ema_decay=self.ema_decay,
+      grad_accum=self.optimizer.grad_accum,
+    )
+
+  def make_optimizer(self, steps_per_epoch: int = 1):
+    """(optimizer, learning-rate schedule) for a run of `epochs` x `steps_per_epoch` steps."""
+    total_updates = max(1, int(self.epochs * steps_per_epoch) // self.optimizer.grad_accum)
+    return make_optimizer(self.optimizer, total_updates=total_updates)
+
+
+def restore_params(
+  workdir: str | pathlib.Path,
+  abstract_params: nnx.State,
+  settings: TrainSettings,
+  *,
+  step: int | None = None,
+  use_ema: bool = True,
+  mesh=None,
+) -> tuple[nnx.State, int]:
+  """The parameters of a run's checkpoint (its EMA when kept and `use_ema`).
+
+  Args:
+    workdir: the run's folder (checkpoints/ inside).
+    abstract_params: shapes and dtypes of the parameters (`nnx.split(nnx.eval_shape(...))[1]`).
+    settings: the run's training settings (they fix the optimizer state's structure).
+    step: the checkpoint; default the latest.
+    use_ema: take the EMA parameters when the run kept them.
+    mesh: where to place them (default all devices, replicated).
+
+  Returns:
+    (params, step).
+  """
+  optimizer, _ = settings.make_optimizer()
+  abstract_state = jax.eval_shape(
+    lambda p: TrainState.create(p, optimizer, seed=0, ema=settings.ema_decay > 0), abstract_params
   )
+  mesh = mesh or mesh_lib.make_mesh()
+  checkpointer = Checkpointer(workdir)
+  try:
+    step = checkpointer.latest_step() if step is None else step
+    state, _ = checkpointer.restore(abstract_like(abstract_state, mesh_lib.replicated(mesh)), step)
+  finally:
+    checkpointer.close()
+  params = state.ema_params if (use_ema and state.ema_params) else state.params
+  return params, int(step)
 
 
 @contextlib.contextmanager
@@ -108,21 +194,31 @@ def _first_non_finite(pending: list[tuple[int, dict]]) -> tuple[int, str] | None
 
 
 def run_training(
-  config,
   workdir: str | pathlib.Path,
   make_data: Callable[[jax.sharding.Sharding, int], TrainData],
   *,
+  init_model: Callable[[], nnx.Module],
+  settings: TrainSettings,
+  schedule: DDPMSchedule,
+  loss: LossConfig,
+  record: Mapping,
   mesh=None,
   progress: bool = True,
   max_steps: int | None = None,
 ) -> TrainResult:
-  """Trains `config` in `workdir`, resuming from its latest checkpoint.
+  """Trains in `workdir`, resuming from its latest checkpoint.
 
   Args:
-    config: the full ConfigDict (model, diffusion, train sections).
     workdir: run directory (checkpoints/, metrics.jsonl, tensorboard/, config.json).
     make_data: `make_data(batch_sharding, global_batch) -> TrainData`; the global batch is
-      `train.batch_size` (per device) times the mesh's devices (`mesh.BatchSizes`).
+      `settings.batch_size` (per device) times the mesh's devices (`mesh.BatchSizes`).
+    init_model: builds the initial model (called once, when no checkpoint exists or to get the
+      structure a checkpoint restores into).
+    settings: epochs, batch, optimizer, LatentAlign, EMA, logging and checkpointing.
+    schedule: the DDPM noise schedule.
+    loss: the objective's settings.
+    record: the run's full configuration as JSON-ready data: written to config.json, and a
+      workdir trained with another model or diffusion section is refused.
     mesh: device mesh (default: all devices on `data`).
     progress: show a progress bar (`drivefuture_jax.progress`).
     max_steps: stop after this many micro-steps in total (for tests); default epochs x steps.
@@ -133,28 +229,19 @@ def run_training(
   workdir = pathlib.Path(workdir)
   workdir.mkdir(parents=True, exist_ok=True)
   mesh = mesh or mesh_lib.make_mesh()
-  check_config_matches(workdir, config)
-  t = config.train
-  sizes = mesh_lib.batch_sizes(t.batch_size, t.grad_accum, mesh)
+  check_config_matches(workdir, record)
+  t = settings
+  sizes = mesh_lib.batch_sizes(t.batch_size, t.optimizer.grad_accum, mesh)
   data = make_data(mesh_lib.batch_sharding(mesh), sizes.global_batch)
   steps_per_epoch = data.steps_per_epoch
   total_steps = int(t.epochs * steps_per_epoch)
   if max_steps is not None:
     total_steps = min(total_steps, max_steps)
 
-  model = model_from_config(config.model, seed=config.seed)
-  graphdef, params = nnx.split(model)
-  optimizer, lr_schedule = make_optimizer(
-    learning_rate=t.learning_rate,
-    name=t.optimizer,
-    grad_clip=t.grad_clip,
-    grad_accum=t.grad_accum,
-    warmup_steps=t.warmup_steps,
-    cosine_decay=t.cosine_decay,
-    total_steps=max(1, int(t.epochs * steps_per_epoch) // t.grad_accum),
-  )
+  graphdef, params = nnx.split(init_model())
+  optimizer, lr_schedule = t.make_optimizer(steps_per_epoch)
   replicated = mesh_lib.replicated(mesh)
-  state = TrainState.create(params, optimizer, seed=config.seed, ema=t.ema_decay > 0)
+  state = TrainState.create(params, optimizer, seed=t.seed, ema=t.ema_decay > 0)
   state = jax.device_put(state, replicated)
 
   checkpointer = Checkpointer(workdir, max_to_keep=t.checkpoint_keep)
@@ -167,7 +254,7 @@ def run_training(
   else:
     start = 0
   if jax.process_index() == 0:
-    save_config_json(workdir, config)
+    save_config_json(workdir, record)
     info = dataclasses.asdict(sizes) | {
       "global_batch": sizes.global_batch,
       "update_batch": sizes.update_batch,
@@ -183,24 +270,16 @@ def run_training(
       graphdef,
       optimizer=optimizer,
       lr_schedule=lr_schedule,
-      schedule=diffusion_schedule_from_config(config),
-      loss_cfg=loss_config_from_config(config),
-      step_cfg=StepConfig(
-        steps_per_epoch=steps_per_epoch,
-        total_epochs=t.epochs,
-        latent_align_beta=t.latent_align_beta,
-        latent_align_e0=t.latent_align_e0,
-        force_alpha_one=t.force_alpha_one,
-        ema_decay=t.ema_decay,
-        grad_accum=t.grad_accum,
-      ),
+      schedule=schedule,
+      loss_cfg=loss,
+      step_cfg=t.step_config(steps_per_epoch),
     ),
     donate_argnums=0,
     out_shardings=(replicated, replicated),
   )
 
   is_main = jax.process_index() == 0
-  logger = MetricLogger(workdir, wandb_project=t.wandb_project, config=config, enabled=is_main)
+  logger = MetricLogger(workdir, wandb_project=t.wandb_project, config=record, enabled=is_main)
   bar = progress_bar(
     total=total_steps,
     initial=start,
@@ -298,104 +377,3 @@ class ArrayTrainData:
 
   def set_state(self, state: dict) -> None:
     self.position = int(state["position"])
-
-
-def open_feature_cache(config, split: str, *, paths=None, progress: bool = True):
-  """The feature cache of `split` for `config`'s feature settings, built first when missing.
-
-  Training reads only the cache ("cache-only", as the paper trains); a missing cache, or one
-  missing this split, is built here with a progress bar (resumable if interrupted).
-  """
-  from drivefuture_jax.data.cache import CacheError, FeatureCache, build_cache, default_cache_dir
-  from drivefuture_jax.data.features import FeatureSettings
-  from drivefuture_jax.data.navsim import NavsimPaths
-  from drivefuture_jax.data.splits import Split, resolve_split
-
-  paths = NavsimPaths.from_env() if paths is None else paths
-  settings = FeatureSettings.from_config(config)
-  cache_dir = config.data.get("cache_dir") or default_cache_dir(settings, paths)
-  # The cache's manifest names builds by the resolved split's name (a YAML path's stem).
-  split = split if isinstance(split, Split) else resolve_split(split, paths)
-  try:
-    return FeatureCache(cache_dir, split=split.name, settings=settings)
-  except CacheError:
-    pass
-  if jax.process_index() == 0:
-    print(
-      f"feature cache of split {split.name!r} not found in {cache_dir}: building it now "
-      f"({config.data.cache_workers} workers)",
-      flush=True,
-    )
-    report = build_cache(
-      split, settings, cache_dir, config.data.cache_workers, paths=paths, progress=progress
-    )
-    print(report.summary(), flush=True)
-  if jax.process_count() > 1:
-    from jax.experimental import multihost_utils
-
-    multihost_utils.sync_global_devices("feature cache built")
-  return FeatureCache(cache_dir, split=split.name, settings=settings)
-
-
-class _CacheTrainData:
-  """The grain pipeline over a feature cache, with the epoch length the loop needs."""
-
-  def __init__(self, cache, config, sharding, global_batch: int):
-    from drivefuture_jax.data import pipeline
-
-    self.steps_per_epoch = pipeline.steps_per_epoch(len(cache), global_batch)
-    self._it = pipeline.train_iterator(
-      cache,
-      global_batch_size=global_batch,
-      seed=config.seed,
-      sharding=sharding,
-      num_workers=config.data.num_workers,
-      prefetch=config.data.get("prefetch", 2),
-    )
-
-  def __next__(self) -> dict:
-    batch = dict(next(self._it))
-    batch.pop("token", None)
-    return batch
-
-  def get_state(self) -> dict:
-    return self._it.get_state()
-
-  def set_state(self, state: dict) -> None:
-    self._it.set_state(state)
-
-  def close(self) -> None:
-    self._it.close()
-
-
-def train(config, workdir, *, progress: bool = True, max_steps: int | None = None) -> TrainResult:
-  """`train.py`: cache-only training of `config` on `config.data.train_split` in `workdir`.
-
-  The trajectory statistics (`data.traj_stats`: the training split's own by default) go into the
-  model section of a copy of `config`, and so into the run's config.json and its evaluation.
-  """
-  mesh_lib.maybe_initialize_distributed()
-  config = copy.deepcopy(config)
-  cache = open_feature_cache(config, config.data.train_split, progress=progress)
-  stats = resolve_stats(config.data.traj_stats, cache, progress=progress)
-  with config.unlocked():
-    config.model.traj_mean = stats.mean
-    config.model.traj_std = stats.std
-  if progress and jax.process_index() == 0:
-    origin = config.data.traj_stats or f"feature cache of {cache.split}, {stats.num_scenes} scenes"
-    print(
-      f"trajectory statistics ({origin}): mean {stats.mean[0]:.4f} {stats.mean[1]:.4f}, "
-      f"std {stats.std[0]:.4f} {stats.std[1]:.4f} m per step",
-      flush=True,
-    )
-  holder = {}
-
-  def make_data(sharding, global_batch):
-    holder["data"] = _CacheTrainData(cache, config, sharding, global_batch)
-    return holder["data"]
-
-  try:
-    return run_training(config, workdir, make_data, progress=progress, max_steps=max_steps)
-  finally:
-    if "data" in holder:
-      holder["data"].close()

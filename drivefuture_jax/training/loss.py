@@ -15,6 +15,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from drivefuture_jax import paper
 from drivefuture_jax.diffusion.schedules import DDPMSchedule
 from drivefuture_jax.models.adapter import planning_condition
 from drivefuture_jax.models.drivefuture import DriveFuture
@@ -29,23 +30,16 @@ SOURCE_GT, SOURCE_KIN, SOURCE_NULL = 0, 1, 2
 class LossConfig:
   """Static settings of the objective (the paper's defaults)."""
 
-  p_gt: float = 0.4
-  p_kin: float = 0.4
-  p_null: float = 0.2
-  lambda_plan: float = 10.0
-  lambda_bev: float = 10.0
+  p_gt: float = paper.P_GT
+  p_kin: float = paper.P_KIN
+  p_null: float = paper.P_NULL
+  lambda_plan: float = paper.LAMBDA_PLAN
+  lambda_bev: float = paper.LAMBDA_BEV
 
   def __post_init__(self):
     probs = (self.p_gt, self.p_kin, self.p_null)
     if min(probs) < 0 or abs(sum(probs) - 1.0) > 1e-6:
       raise ValueError(f"p_gt, p_kin, p_null must be >= 0 and sum to 1, got {probs}")
-
-
-def loss_config_from_config(config) -> LossConfig:
-  t = config.train
-  return LossConfig(
-    p_gt=t.p_gt, p_kin=t.p_kin, p_null=t.p_null, lambda_plan=t.lambda_plan, lambda_bev=t.lambda_bev
-  )
 
 
 @chex.dataclass(frozen=True)

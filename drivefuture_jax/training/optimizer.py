@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import optax
+
+from drivefuture_jax import paper
 
 
 def learning_rate_schedule(
@@ -31,38 +35,56 @@ OPTIMIZERS = {
 }
 
 
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class OptimizerSettings:
+  """The optimizer of a run (the paper's: Adam 1e-4, clip 1.0, 5 accumulated micro-steps).
+
+  Attributes:
+    learning_rate: peak learning rate.
+    name: one of OPTIMIZERS.
+    grad_clip: global-norm clip of the (accumulated) gradient; <= 0 disables it.
+    grad_accum: micro-batches averaged per update, via `optax.MultiSteps`.
+    warmup_steps: linear warmup, in optimizer updates.
+    cosine_decay: cosine decay to zero over the run's updates after the warmup.
+  """
+
+  learning_rate: float = paper.LEARNING_RATE
+  name: str = "adam"
+  grad_clip: float = paper.GRAD_CLIP
+  grad_accum: int = 1
+  warmup_steps: int = 0
+  cosine_decay: bool = False
+
+  def __post_init__(self):
+    if self.name not in OPTIMIZERS:
+      raise ValueError(f"train.optimizer must be one of {sorted(OPTIMIZERS)}, got {self.name!r}")
+    if self.grad_accum < 1:
+      raise ValueError(f"train.grad_accum must be >= 1, got {self.grad_accum}")
+    if not self.learning_rate > 0:
+      raise ValueError(f"train.learning_rate must be > 0, got {self.learning_rate}")
+
+
 def make_optimizer(
-  *,
-  learning_rate: float,
-  name: str = "adam",
-  grad_clip: float,
-  grad_accum: int = 1,
-  warmup_steps: int = 0,
-  cosine_decay: bool = False,
-  total_steps: int = 1,
+  settings: OptimizerSettings, *, total_updates: int = 1
 ) -> tuple[optax.GradientTransformation, optax.Schedule]:
-  """Adam(lr) (or another of OPTIMIZERS) after clipping the (accumulated) gradient to global
-  norm `grad_clip`.
+  """The optimizer of `settings`: clipping, then Adam(lr) (or another of OPTIMIZERS), wrapped in
+  `optax.MultiSteps` when gradients are accumulated.
 
   Args:
-    learning_rate: peak learning rate (1e-4 in the paper).
-    name: "adam" (the paper), "adamw" or "sgd".
-    grad_clip: global-norm clip (1.0 in the paper); <= 0 disables it.
-    grad_accum: micro-batches averaged per update (5 in the paper), via `optax.MultiSteps`.
-    warmup_steps, cosine_decay, total_steps: schedule, in optimizer updates.
+    settings: the optimizer's settings.
+    total_updates: optimizer updates of the whole run (the cosine schedule's length).
 
   Returns:
     (optimizer, schedule); `schedule(update_count)` is the learning rate.
   """
-  if name not in OPTIMIZERS:
-    raise ValueError(f"train.optimizer must be one of {sorted(OPTIMIZERS)}, got {name!r}")
-  if grad_accum < 1:
-    raise ValueError(f"grad_accum must be >= 1, got {grad_accum}")
   schedule = learning_rate_schedule(
-    learning_rate, warmup_steps=warmup_steps, cosine_decay=cosine_decay, total_steps=total_steps
+    settings.learning_rate,
+    warmup_steps=settings.warmup_steps,
+    cosine_decay=settings.cosine_decay,
+    total_steps=total_updates,
   )
-  parts = [optax.clip_by_global_norm(grad_clip)] if grad_clip > 0 else []
-  tx = optax.chain(*parts, OPTIMIZERS[name](schedule))
-  if grad_accum > 1:
-    tx = optax.MultiSteps(tx, every_k_schedule=grad_accum)
+  parts = [optax.clip_by_global_norm(settings.grad_clip)] if settings.grad_clip > 0 else []
+  tx = optax.chain(*parts, OPTIMIZERS[settings.name](schedule))
+  if settings.grad_accum > 1:
+    tx = optax.MultiSteps(tx, every_k_schedule=settings.grad_accum)
   return tx, schedule

@@ -9,9 +9,10 @@ import jax.numpy as jnp
 import optax
 from flax import nnx
 
+from drivefuture_jax import paper
 from drivefuture_jax.diffusion.schedules import DDPMSchedule
-from drivefuture_jax.training.loss import Batch, LossConfig, drivefuture_loss
 from drivefuture_jax.models.adapter import latent_align_alpha
+from drivefuture_jax.training.loss import Batch, LossConfig, drivefuture_loss
 from drivefuture_jax.training.state import TrainState
 
 
@@ -30,8 +31,8 @@ class StepConfig:
 
   steps_per_epoch: int
   total_epochs: float
-  latent_align_beta: float = 0.25
-  latent_align_e0: float = 0.83
+  latent_align_beta: float = paper.LATENT_ALIGN_BETA
+  latent_align_e0: float = paper.LATENT_ALIGN_E0
   force_alpha_one: bool = False
   ema_decay: float = 0.0
   grad_accum: int = 1

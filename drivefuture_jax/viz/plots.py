@@ -684,16 +684,16 @@ def _dominant_source(w_kin: float, w_tw: float) -> tuple[str, str]:
 
 
 def plot_denoising_trace(
-  trace: Sequence[Any],
+  trajectories: np.ndarray,
+  w_kin: np.ndarray,
+  w_tw: np.ndarray,
   *,
-  traj_mean: Sequence[float],
-  traj_std: Sequence[float],
   steps: Sequence[int] | None = None,
-  scene_index: int = 0,
-  source: str = "x0",
+  label: str = "Tweedie estimates",
   kinematic: np.ndarray | None = None,
   human: np.ndarray | None = None,
   num_panels: int = 6,
+  title: str = "denoising trace",
 ) -> Figure:
   """Proposals at chosen denoising steps, with the weights of the two guidance sources.
 
@@ -703,35 +703,33 @@ def plot_denoising_trace(
   hand-over from the kinematic to the Tweedie source reads across the panels.
 
   Args:
-    trace: `SamplerOutput.trace` of a sampler run with `trace=True`, a `SamplerTrace`: actions
-      (S, B, P, T, C) after each step, x0 (S, B, P, T, C) Tweedie estimates per step, w_kin and
-      w_tw (S,).
-    traj_mean, traj_std: the action normalisation (`model.traj_mean`, `model.traj_std`).
+    trajectories: (S, P, T, 3) one scene's proposals (x, y, heading) after every step i (0 the
+      noisiest): `SamplerTrace.trajectories(...)[:, b]`, Tweedie's x0 or the noisy samples.
+    w_kin, w_tw: (S,) the guidance weights applied at each step (`SamplerTrace.w_kin/w_tw`).
     steps: loop indices to show (default `default_trace_steps(S, num_panels)`).
-    scene_index: which of the B scenes.
-    source: "x0" shows each step's Tweedie estimate of the clean plan (what the Tweedie source
-      conditions on); "sample" shows the noisy sample after the step.
+    label: what the trajectories are, for the title.
     kinematic: (T, 3) the kinematic rollout tau^kin, dashed in every panel.
     human: (T, 3) the human future, in every panel.
     num_panels: panels when `steps` is not given.
+    title: the figure's title, before the label.
 
   Returns:
     The figure; panel axes first, the weight axes last.
   """
-  from drivefuture_jax.models.trajectory_tokenizer import action_to_trajectory
-
-  actions, w_kin, w_tw, x0 = trace.actions, trace.w_kin, trace.w_tw, trace.x0
-  if source not in ("x0", "sample"):
-    raise ValueError(f"source must be 'x0' or 'sample', got {source!r}")
+  trajectories = np.asarray(trajectories, np.float64)
   w_kin, w_tw = np.asarray(w_kin, np.float64), np.asarray(w_tw, np.float64)
   num_steps = w_kin.shape[0]
+  if trajectories.ndim != 4 or trajectories.shape[0] != num_steps or w_tw.shape != w_kin.shape:
+    raise ValueError(
+      f"trajectories must be (S, P, T, 3) with S = {num_steps} weights per source, got "
+      f"{trajectories.shape}, w_kin {w_kin.shape}, w_tw {w_tw.shape}"
+    )
   steps = default_trace_steps(num_steps, num_panels) if steps is None else list(steps)
   for s in steps:
     if not 0 <= s < num_steps:
       raise ValueError(f"step {s} is outside the trace's {num_steps} steps")
-  chosen = np.asarray(x0 if source == "x0" else actions)[:, scene_index]
-  trajs = np.asarray(action_to_trajectory(chosen[np.asarray(steps)], traj_mean, traj_std))
-  final = np.asarray(action_to_trajectory(chosen[-1], traj_mean, traj_std))
+  trajs = trajectories[np.asarray(steps)]
+  final = trajectories[-1]
   limits = _trajectory_limits(final, kinematic, human, base=(-6.0, 10.0, -8.0, 8.0))
   n = len(steps)
   fig = Figure(figsize=(2.8 * n, 6.6), layout="constrained")
@@ -764,6 +762,5 @@ def plot_denoising_trace(
   wax.set_xlabel("sampler step i (0 = noisiest)")
   wax.set_ylabel("weight")
   wax.legend(fontsize=7, loc="upper center")
-  label = "Tweedie estimates" if source == "x0" else "samples"
-  fig.suptitle(f"denoising trace ({label}), scene {scene_index}", fontsize=10)
+  fig.suptitle(f"{title} ({label})", fontsize=10)
   return fig

@@ -194,22 +194,6 @@ def test_worker_processes_write_the_same_entries(world, built, tmp_path):
   assert_same_entries(tmp_path, full_dir)
 
 
-def test_command_line(world, tmp_path, monkeypatch, capsys):
-  monkeypatch.setenv("OPENSCENE_DATA_ROOT", str(world / "openscene"))
-  monkeypatch.setenv("NUPLAN_MAPS_ROOT", str(world / "maps"))
-  monkeypatch.setenv("NAVSIM_EXP_ROOT", str(tmp_path / "exp"))
-  args = ["--split", SPLIT, "--config", "configs/demo.py", "--no-progress", "--workers", "0"]
-  sizes = ["--config.model.image_size=(16, 64)", "--config.model.bev_size=(16, 32)"]
-  assert C.main([*args, "--cache-dir", str(tmp_path / "c"), *sizes]) == 0
-  out = capsys.readouterr().out
-  assert "7 built" in out and "tokens/s" in out and "KiB/token" in out
-  assert C.main([*args, "--cache-dir", str(tmp_path / "c")]) == 1
-  assert "other feature settings" in capsys.readouterr().err
-  # Without --cache-dir the folder is named after the settings hash under NAVSIM_EXP_ROOT.
-  assert C.main([*args, *sizes]) == 0
-  assert len(list((tmp_path / "exp" / "training_cache").glob("drivefuture_*/manifest.json"))) == 1
-
-
 def test_trajectory_stats_from_the_cache_equal_those_from_the_logs(world, built):
   # Training computes its normalisation from the feature cache (no images read); the logs give
   # the same numbers.

@@ -9,11 +9,12 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from drivefuture_jax.runs.configs import load_config
 from drivefuture_jax.data import features as F
 from drivefuture_jax.data import maps, stats
 from drivefuture_jax.data.navsim import Annotations, SensorFileError, parse_frame
 from drivefuture_jax.data.scenes import Scene, SceneMetadata
+from drivefuture_jax.runs import build
+from drivefuture_jax.runs.configs import load_config
 
 from .conftest import make_frame, write_maps_root
 
@@ -320,8 +321,8 @@ def test_agent_targets_keep_the_nearest_vehicles():
 
 
 def test_settings_from_configs_and_hash():
-  demo = F.FeatureSettings.from_config(load_config(ROOT / "configs" / "demo.py"))
-  navtrain = F.FeatureSettings.from_config(load_config(ROOT / "configs" / "navtrain.py"))
+  demo = build.feature_settings(load_config(ROOT / "configs" / "demo.py"))
+  navtrain = build.feature_settings(load_config(ROOT / "configs" / "navtrain.py"))
   assert demo.image_size == (64, 256) and demo.bev_size == (32, 64) and demo.bev_pixel_size == 1.0
   assert navtrain.image_size == (512, 2048) and navtrain.bev_size == (128, 256)
   assert navtrain.bev_pixel_size == 0.25 and navtrain.future_frame_offset == 3

@@ -7,9 +7,8 @@ import pytest
 from flax import nnx
 
 from drivefuture_jax.diffusion.guidance import PFGSchedule, step_weights
-from drivefuture_jax.diffusion.sampler import sampler_config_from_config
 from drivefuture_jax.diffusion.schedules import DDPMSchedule
-from drivefuture_jax.models.drivefuture import model_from_config
+from drivefuture_jax.runs import build
 from tests.conftest import ROOT, tiny_config
 
 
@@ -23,11 +22,11 @@ def bench():
 
 def _count(bench, overrides, weights=None):
   config = tiny_config(overrides)
-  graphdef, params = nnx.split(model_from_config(config.model))
+  graphdef, params = nnx.split(build.build_model(config))
   m = config.model
   z_t = jax.random.normal(jax.random.key(0), (2, m.bev_grid[0] * m.bev_grid[1] + 1, m.d_model))
   motion = jax.numpy.tile(jax.numpy.array([[8.0, 0.0, 0.3, 0.0]]), (2, 1))
-  sconf = sampler_config_from_config(config)
+  sconf = build.sampler_config(config)
   return sconf, bench.count_flops(
     graphdef, params, z_t, motion, sconf, schedule=DDPMSchedule(), weights=weights
   )

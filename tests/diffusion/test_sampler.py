@@ -24,7 +24,6 @@ from drivefuture_jax.diffusion.sampler import (
   null_kin_branch,
   pfg_combine,
   pfg_sample,
-  sampler_config_from_config,
   scene_context,
   select_medoid,
   single_branch,
@@ -32,14 +31,14 @@ from drivefuture_jax.diffusion.sampler import (
   tweedie_branch,
 )
 from drivefuture_jax.diffusion.schedules import DDPMSchedule
-from drivefuture_jax.models.drivefuture import model_from_config
+from drivefuture_jax.runs import build
 from tests.conftest import random_batch, tiny_config
 
 
 @pytest.fixture(scope="module")
 def setup():
   config = tiny_config()
-  model = model_from_config(config.model)
+  model = build.build_model(config)
   # make the future pathway matter, as after training
   for i, blk in enumerate(model.planner.blocks):
     shape = blk.future_attn.out.kernel[...].shape
@@ -62,7 +61,7 @@ def _sample(graphdef, params, z_t, motion, keys, sconf, weights=None):
 
 def test_batched_equals_per_scene(setup):
   config, graphdef, params, batch, z_t = setup
-  sconf = sampler_config_from_config(config)
+  sconf = build.sampler_config(config)
   keys = jax.random.split(jax.random.key(7), 3)
   full = _sample(graphdef, params, z_t, batch.ego_motion, keys, sconf)
   assert full.proposals.shape == (3, 6, 8, 3) and full.selected.shape == (3, 8, 3)
@@ -76,7 +75,7 @@ def test_batched_equals_per_scene(setup):
 
 def test_one_compile_for_every_batch_and_schedule(setup, monkeypatch):
   config, graphdef, params, batch, _ = setup
-  sconf = sampler_config_from_config(config)
+  sconf = build.sampler_config(config)
   traces = []
   traced = sampler.pfg_sample
   monkeypatch.setattr(sampler, "pfg_sample", lambda *a, **k: traces.append(1) or traced(*a, **k))
@@ -96,7 +95,7 @@ def test_weights_argument_equals_the_configs_schedule(setup):
   config, graphdef, params, batch, z_t = setup
   keys = jax.random.split(jax.random.key(2), 3)
   schedule = PFGSchedule(w_kin_max=1.2, rho=0.6, w_tw_max=2.0, nu=0.2)
-  base = sampler_config_from_config(config)
+  base = build.sampler_config(config)
   by_config = dataclasses.replace(base, guidance=schedule)
   fn = jax.jit(
     chex.assert_max_traces(
@@ -119,7 +118,7 @@ def test_weights_argument_equals_the_configs_schedule(setup):
 
 def test_weights_for_other_steps_rejected(setup):
   config, graphdef, params, batch, z_t = setup
-  sconf = sampler_config_from_config(config)
+  sconf = build.sampler_config(config)
   keys = jax.random.split(jax.random.key(0), 3)
   with pytest.raises(ValueError, match="step_weights"):
     _sample(graphdef, params, z_t, batch.ego_motion, keys, sconf, step_weights(PFGSchedule(), 4))
@@ -127,7 +126,7 @@ def test_weights_for_other_steps_rejected(setup):
 
 def test_trace_records_schedule_and_handover(setup):
   config, graphdef, params, batch, z_t = setup
-  sconf = dataclasses.replace(sampler_config_from_config(config), trace=True)
+  sconf = dataclasses.replace(build.sampler_config(config), trace=True)
   out = _sample(
     graphdef, params, z_t, batch.ego_motion, jax.random.split(jax.random.key(1), 3), sconf
   )
@@ -154,7 +153,7 @@ def test_trace_records_schedule_and_handover(setup):
 def test_branches_compose_the_guided_step(setup):
   """The functions a benchmark counts are the ones a step runs."""
   config, graphdef, params, batch, z_t = setup
-  sconf = sampler_config_from_config(config)
+  sconf = build.sampler_config(config)
   schedule = DDPMSchedule()
   a_s = jax.random.normal(jax.random.key(5), (3, 6, 8, 4))
   t = jnp.int32(40)
@@ -205,7 +204,7 @@ def test_branches_compose_the_guided_step(setup):
 def test_guidance_changes_proposals_and_switches_work(setup):
   config, graphdef, params, batch, z_t = setup
   keys = jax.random.split(jax.random.key(3), 3)
-  base = sampler_config_from_config(config)
+  base = build.sampler_config(config)
   pfg = _sample(graphdef, params, z_t, batch.ego_motion, keys, base)
   off = _sample(
     graphdef, params, z_t, batch.ego_motion, keys, dataclasses.replace(base, use_dspcfg=False)
@@ -242,10 +241,10 @@ def test_guidance_changes_proposals_and_switches_work(setup):
 
 def test_plain_ddpm_without_world_model():
   config = tiny_config(["model.use_wm=False"])
-  model = model_from_config(config.model)
+  model = build.build_model(config)
   graphdef, params = nnx.split(model)
   batch = random_batch(config, 2)
-  sconf = sampler_config_from_config(config)
+  sconf = build.sampler_config(config)
   branches = branches_of(model, sconf)
   assert not branches.future and not branches.pfg
   fn = make_sample_fn(graphdef, schedule=DDPMSchedule(), config=sconf)
@@ -279,7 +278,7 @@ def test_steppers_are_values():
     schedule.ddim_step(a, eps, t, t_prev, noise, eta=0.5),
   )
   assert stepper_from_name("ddim") == DDIMStep() and stepper_from_name("ddpm") == DDPMStep()
-  assert sampler_config_from_config(tiny_config(["sampler.method='ddim'"])).stepper == DDIMStep()
+  assert build.sampler_config(tiny_config(["sampler.method='ddim'"])).stepper == DDIMStep()
 
 
 def test_bad_sampler_settings():

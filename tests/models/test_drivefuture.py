@@ -7,21 +7,20 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from drivefuture_jax.runs.configs import load_config
-from drivefuture_jax.diffusion.sampler import pfg_sample, sampler_config_from_config
+from drivefuture_jax.diffusion.sampler import pfg_sample
 from drivefuture_jax.diffusion.schedules import DDPMSchedule
-from drivefuture_jax.training.loss import LossConfig, drivefuture_loss
 from drivefuture_jax.models.drivefuture import (
   DriveFuture,
-  model_from_config,
-  model_kwargs_from_config,
 )
+from drivefuture_jax.runs import build
+from drivefuture_jax.runs.configs import load_config
+from drivefuture_jax.training.loss import LossConfig, drivefuture_loss
 from tests.conftest import ROOT, random_batch, tiny_config
 
 
 @pytest.fixture(scope="module")
 def model():
-  return model_from_config(tiny_config().model)
+  return build.build_model(tiny_config())
 
 
 def test_state_is_params_only(model):
@@ -64,7 +63,7 @@ def _non_zero(tree):
 @pytest.fixture(scope="module")
 def trained_looking():
   """A model whose future attention is no longer zero (zero-init blocks the world model's grads)."""
-  model = model_from_config(tiny_config().model)
+  model = build.build_model(tiny_config())
   for i, blk in enumerate(model.planner.blocks):
     shape = blk.future_attn.out.kernel[...].shape
     blk.future_attn.out.kernel[...] = 0.1 * jax.random.normal(jax.random.key(i), shape)
@@ -101,7 +100,7 @@ def test_future_branch_receives_no_gradient(config, trained_looking):
 
 def test_navtrain_shapes_with_eval_shape():
   config = load_config(ROOT / "configs" / "navtrain.py")
-  model = nnx.eval_shape(lambda: model_from_config(config.model))
+  model = nnx.eval_shape(lambda: build.build_model(config))
   graphdef, params = nnx.split(model)
   b = 2
   h, w = config.model.image_size
@@ -118,7 +117,7 @@ def test_navtrain_shapes_with_eval_shape():
   assert bev.shape == (b, 128, 256, 7)
   assert z_hat.shape == (b, 16, 256)
 
-  sconf = sampler_config_from_config(config)
+  sconf = build.sampler_config(config)
 
   def sample(p, z_t, motion, keys):
     return pfg_sample(
@@ -148,7 +147,7 @@ def test_navtrain_shapes_with_eval_shape():
 def test_ablation_switches_build_and_trace(overrides):
   """Every switch builds and traces the loss (abstractly: the numerics are tested above)."""
   config = tiny_config(overrides)
-  kwargs = model_kwargs_from_config(config.model)
+  kwargs = build.model_kwargs(config)
   abstract = nnx.eval_shape(lambda: DriveFuture(**kwargs, rngs=nnx.Rngs(0)))
   graphdef, params = nnx.split(abstract)
   batch = random_batch(config, 2)

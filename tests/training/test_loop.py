@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 
 from drivefuture_jax.runs.configs import load_config
+from drivefuture_jax.runs.training import train_on
 from drivefuture_jax.training.checkpointing import CheckpointError
 from drivefuture_jax.training.logging import MetricLogger, read_metrics
-from drivefuture_jax.training.loop import ArrayTrainData, NonFiniteLossError, run_training
+from drivefuture_jax.training.loop import ArrayTrainData, NonFiniteLossError
 from tests.conftest import ROOT, random_batch, tiny_config
 
 
@@ -33,11 +34,11 @@ def _make_data(arrays):
 def test_two_steps_then_resume_is_exact(tmp_path):
   config = _config()
   arrays = _arrays(config)
-  full = run_training(config, tmp_path / "full", _make_data(arrays), progress=False, max_steps=4)
+  full = train_on(config, tmp_path / "full", _make_data(arrays), progress=False, max_steps=4)
   assert full.step == 4
-  part = run_training(config, tmp_path / "part", _make_data(arrays), progress=False, max_steps=2)
+  part = train_on(config, tmp_path / "part", _make_data(arrays), progress=False, max_steps=2)
   assert part.step == 2
-  resumed = run_training(config, tmp_path / "part", _make_data(arrays), progress=False, max_steps=4)
+  resumed = train_on(config, tmp_path / "part", _make_data(arrays), progress=False, max_steps=4)
   assert resumed.step == 4
   for a, b in zip(
     jax.tree.leaves(full.state.params), jax.tree.leaves(resumed.state.params), strict=True
@@ -56,10 +57,10 @@ def test_two_steps_then_resume_is_exact(tmp_path):
 def test_config_mismatch_is_refused(tmp_path):
   config = _config()
   arrays = _arrays(config)
-  run_training(config, tmp_path, _make_data(arrays), progress=False, max_steps=1)
+  train_on(config, tmp_path, _make_data(arrays), progress=False, max_steps=1)
   other = _config(["model.d_model=48", "model.num_heads=4"])
   with pytest.raises(CheckpointError, match="model.d_model"):
-    run_training(other, tmp_path, _make_data(arrays), progress=False, max_steps=2)
+    train_on(other, tmp_path, _make_data(arrays), progress=False, max_steps=2)
 
 
 def test_non_finite_loss_stops_without_saving(tmp_path):
@@ -68,7 +69,7 @@ def test_non_finite_loss_stops_without_saving(tmp_path):
   arrays["trajectory"] = arrays["trajectory"].copy()
   arrays["trajectory"][:] = np.nan
   with pytest.raises(NonFiniteLossError, match="non-finite plan loss at step 1"):
-    run_training(config, tmp_path, _make_data(arrays), progress=False, max_steps=4)
+    train_on(config, tmp_path, _make_data(arrays), progress=False, max_steps=4)
   assert not list((tmp_path / "checkpoints").glob("[0-9]*"))
 
 

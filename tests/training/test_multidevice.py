@@ -17,7 +17,8 @@ SCRIPT = textwrap.dedent(
   sys.path.insert(0, %r)
   from tests.conftest import random_batch, tiny_config
   from drivefuture_jax.training import mesh as mesh_lib
-  from drivefuture_jax.training.loop import ArrayTrainData, run_training
+  from drivefuture_jax.runs.training import train_on
+  from drivefuture_jax.training.loop import ArrayTrainData
   from drivefuture_jax.training.logging import read_metrics
   assert jax.device_count() == 4, jax.devices()
   # SGD: parameters are then linear in the gradients, so float tolerance applies to them too
@@ -35,7 +36,7 @@ SCRIPT = textwrap.dedent(
     config = config_for(n)
     workdir = tempfile.mkdtemp()
     mesh = mesh_lib.make_mesh(jax.devices()[:n])
-    res = run_training(config, workdir, make, mesh=mesh, progress=False, max_steps=2)
+    res = train_on(config, workdir, make, mesh=mesh, progress=False, max_steps=2)
     assert len(res.state.params["planner"]["action_out"]["kernel"][...].sharding.device_set) == n
     out[n] = (res.state.params, [r["loss"] for r in read_metrics(workdir)])
   np.testing.assert_allclose(out[1][1], out[4][1], rtol=1e-5)

@@ -12,9 +12,9 @@ import pytest
 from flax import nnx
 
 from drivefuture_jax.diffusion.schedules import DDPMSchedule
-from drivefuture_jax.training.loss import LossConfig
 from drivefuture_jax.models.drivefuture import DriveFuture
-from drivefuture_jax.training.optimizer import make_optimizer
+from drivefuture_jax.training.loss import LossConfig
+from drivefuture_jax.training.optimizer import OptimizerSettings, make_optimizer
 from drivefuture_jax.training.state import TrainState
 from drivefuture_jax.training.steps import StepConfig, make_train_step
 from tests.numpy_params import numpy_params
@@ -76,7 +76,7 @@ def _batch(b, seed=0):
 
 
 def _step_fn(graphdef, *, loss_cfg=None, grad_accum=1, ema_decay=0.0, **opt_kwargs):
-  optimizer, lr_schedule = make_optimizer(grad_accum=grad_accum, **opt_kwargs)
+  optimizer, lr_schedule = make_optimizer(OptimizerSettings(grad_accum=grad_accum, **opt_kwargs))
   step = make_train_step(
     graphdef,
     optimizer=optimizer,

@@ -14,7 +14,7 @@ import pytest
 
 from drivefuture_jax.data.navsim import NavsimPaths
 from drivefuture_jax.data.stats import NAVTRAIN_STATS, trajectory_stats
-from tests.conftest import ROOT, TINY_TRAIN_OVERRIDES
+from tests.conftest import ROOT, TINY_CONFIG
 
 pytestmark = pytest.mark.slow
 
@@ -33,11 +33,10 @@ def _train_cmd(workdir, epochs=3):
     sys.executable,
     str(ROOT / "train.py"),
     "--config",
-    str(ROOT / "configs" / "demo.py"),
+    TINY_CONFIG,
     "--workdir",
     str(workdir),
     f"--config.train.epochs={epochs}",
-    *[f"--config.{o}" for o in TINY_TRAIN_OVERRIDES],
   ]
 
 
@@ -143,8 +142,7 @@ def test_evaluate_passes_the_traffic_choice_on(runs, tmp_path, source):
   if source == "model":
     args += ["--workdir", str(runs["full"])]
   else:
-    args += ["--baseline", "constant_velocity", "--config", str(ROOT / "configs" / "demo.py")]
-    args += [f"--config.{o}" for o in TINY_TRAIN_OVERRIDES]
+    args += ["--baseline", "constant_velocity", "--config", TINY_CONFIG]
   res = _evaluate(runs, *args, "--num-plots", "0", "--workers", "1")
   assert res.returncode == 0, res.stderr[-3000:]
   assert json.loads((out / "summary.json").read_text())["traffic"] == "reactive_idm"
@@ -170,7 +168,7 @@ def test_clear_errors(runs, args, message, tmp_path):
 
 
 def test_config_that_does_not_match_the_checkpoint(runs, tmp_path):
-  config = str(ROOT / "configs" / "demo.py")
+  config = TINY_CONFIG
   args = ["--split", "synthetic_test", "--workdir", str(runs["full"]), "--config", config]
   res = _evaluate(runs, *args, "--output", str(tmp_path / "out"), timeout=300)
   assert res.returncode == 2

@@ -1,0 +1,166 @@
+"""Config sections to the library's typed objects: the one place that reads a ConfigDict's fields.
+
+Each function maps one section of a `get_config()` config (configs/navtrain.py) to the frozen
+settings a library layer takes:
+
+  model      -> `model_kwargs` (DriveFuture's keyword arguments), `build_model`
+  diffusion  -> `diffusion_schedule` (DDPMSchedule)
+  sampler    -> `sampler_config` (SamplerConfig with its PFGSchedule and Stepper)
+  train      -> `loss_config` (LossConfig), `train_settings` (TrainSettings, OptimizerSettings)
+  model+data -> `feature_settings` (FeatureSettings, what the feature cache holds)
+
+`record` is the JSON-ready copy of a config that a run keeps in config.json.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import jax.numpy as jnp
+import ml_collections
+
+from drivefuture_jax.data.features import FeatureSettings
+from drivefuture_jax.diffusion.guidance import PFGSchedule
+from drivefuture_jax.diffusion.sampler import SamplerConfig, stepper_from_name
+from drivefuture_jax.diffusion.schedules import DDPMSchedule
+from drivefuture_jax.models import drivefuture
+from drivefuture_jax.training.loop import TrainSettings
+from drivefuture_jax.training.loss import LossConfig
+from drivefuture_jax.training.optimizer import OptimizerSettings
+
+DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
+
+
+def record(config: ml_collections.ConfigDict) -> dict[str, Any]:
+  """The config as JSON-ready data (tuples as lists), as config.json keeps it."""
+  return json.loads(config.to_json_best_effort(sort_keys=True))
+
+
+def model_kwargs(config: ml_collections.ConfigDict) -> dict[str, Any]:
+  """`DriveFuture`'s keyword arguments from the `model` section."""
+  m = config.model
+  if m.dtype not in DTYPES:
+    raise ValueError(f"model.dtype must be one of {sorted(DTYPES)}, got {m.dtype!r}")
+  return dict(
+    backbone=m.backbone,
+    backbone_width=int(m.backbone_width),
+    backbone_norm=m.backbone_norm,
+    num_frames=int(m.num_frames),
+    num_views=int(m.num_views),
+    anchor_grid=tuple(m.anchor_grid),
+    bev_grid=tuple(m.bev_grid),
+    bev_layers=int(m.bev_layers),
+    d_model=int(m.d_model),
+    num_heads=int(m.num_heads),
+    ffn_dim=int(m.ffn_dim),
+    status_dim=int(m.status_dim),
+    bev_classes=int(m.bev_classes),
+    bev_size=tuple(m.bev_size),
+    horizon=int(m.horizon),
+    traj_mean=tuple(float(v) for v in m.traj_mean),
+    traj_std=tuple(float(v) for v in m.traj_std),
+    wm_queries=int(m.wm_queries),
+    wm_layers=int(m.wm_layers),
+    wm_ffn_dim=int(m.wm_ffn_dim),
+    dit_layers=int(m.dit_layers),
+    dit_heads=int(m.dit_heads),
+    action_tokens=m.action_tokens,
+    use_wm=bool(m.use_wm),
+    use_wm_to_dit=bool(m.use_wm_to_dit),
+    use_interact=bool(m.use_interact),
+    dtype=DTYPES[m.dtype],
+  )
+
+
+def build_model(config: ml_collections.ConfigDict, *, seed: int | None = None):
+  """The initialised model of the `model` section (seed: default `config.seed`)."""
+  return drivefuture.build_model(seed=config.seed if seed is None else seed, **model_kwargs(config))
+
+
+def diffusion_schedule(config: ml_collections.ConfigDict) -> DDPMSchedule:
+  """The DDPM schedule of the `diffusion` section."""
+  d = config.diffusion
+  return DDPMSchedule(
+    num_train_timesteps=int(d.num_train_timesteps),
+    beta_schedule=d.beta_schedule,
+    clip_sample=bool(d.clip_sample),
+    clip_range=float(d.clip_range),
+  )
+
+
+def guidance_schedule(config: ml_collections.ConfigDict) -> PFGSchedule:
+  """PFG's weight schedule from the `sampler` section."""
+  s = config.sampler
+  return PFGSchedule(w_kin_max=s.w_kin_max, rho=s.rho, w_tw_max=s.w_tw_max, nu=s.nu)
+
+
+def sampler_config(config: ml_collections.ConfigDict) -> SamplerConfig:
+  """The sampler's settings from the `sampler` section."""
+  s = config.sampler
+  return SamplerConfig(
+    num_proposals=int(s.num_proposals),
+    num_steps=int(s.num_steps),
+    stepper=stepper_from_name(s.method),
+    use_dspcfg=bool(s.use_dspcfg),
+    use_kinematic_extrap=bool(s.use_kinematic_extrap),
+    guidance=guidance_schedule(config),
+    selection=s.selection,
+  )
+
+
+def loss_config(config: ml_collections.ConfigDict) -> LossConfig:
+  """The objective's settings from the `train` section."""
+  t = config.train
+  return LossConfig(
+    p_gt=t.p_gt, p_kin=t.p_kin, p_null=t.p_null, lambda_plan=t.lambda_plan, lambda_bev=t.lambda_bev
+  )
+
+
+def optimizer_settings(config: ml_collections.ConfigDict) -> OptimizerSettings:
+  """The optimizer from the `train` section."""
+  t = config.train
+  return OptimizerSettings(
+    learning_rate=float(t.learning_rate),
+    name=t.optimizer,
+    grad_clip=float(t.grad_clip),
+    grad_accum=int(t.grad_accum),
+    warmup_steps=int(t.warmup_steps),
+    cosine_decay=bool(t.cosine_decay),
+  )
+
+
+def train_settings(config: ml_collections.ConfigDict) -> TrainSettings:
+  """The loop's settings from the `train` section (and the run's seed)."""
+  t = config.train
+  return TrainSettings(
+    epochs=t.epochs,
+    batch_size=int(t.batch_size),
+    optimizer=optimizer_settings(config),
+    latent_align_beta=float(t.latent_align_beta),
+    latent_align_e0=float(t.latent_align_e0),
+    force_alpha_one=bool(t.force_alpha_one),
+    ema_decay=float(t.ema_decay),
+    seed=int(config.seed),
+    log_every=int(t.log_every),
+    checkpoint_every_epochs=int(t.checkpoint_every_epochs),
+    checkpoint_keep=int(t.checkpoint_keep),
+    wandb_project=t.wandb_project,
+  )
+
+
+def feature_settings(config: ml_collections.ConfigDict) -> FeatureSettings:
+  """What the feature cache holds: image and BEV sizes of `model`, the `data` feature fields."""
+  m, d = config.model, config.data
+  return FeatureSettings(
+    image_size=tuple(m.image_size),
+    bev_size=tuple(m.bev_size),
+    future_frame_offset=int(m.future_frame_offset),
+    num_poses=int(m.horizon),
+    crop_top_bottom=d.crop_top_bottom,
+    crop_sides=d.crop_sides,
+    bev_pixel_size=d.bev_pixel_size,
+    num_agents=d.num_agents,
+    jpeg_quality=d.jpeg_quality,
+    allow_missing_history=d.allow_missing_history,
+  )

@@ -1,0 +1,145 @@
+"""`train.py`: cache-only training of a config on its training split.
+
+Builds the feature cache when missing, resolves the trajectory statistics (`data.traj_stats`),
+builds the model, objective, schedule and loop settings from the config (`runs.build`) and runs
+`training.loop.run_training` over the grain pipeline of the cache.
+"""
+
+from __future__ import annotations
+
+import copy
+import os
+
+import jax
+import ml_collections
+
+from drivefuture_jax.data import pipeline
+from drivefuture_jax.data.cache import FeatureCache
+from drivefuture_jax.data.stats import resolve_stats
+from drivefuture_jax.runs import build
+from drivefuture_jax.runs.cache import open_feature_cache
+from drivefuture_jax.training import mesh as mesh_lib
+from drivefuture_jax.training.loop import TrainResult, run_training
+
+
+class CacheTrainData:
+  """The grain pipeline over a feature cache, with the epoch length the loop needs."""
+
+  def __init__(
+    self,
+    cache: FeatureCache,
+    sharding,
+    global_batch: int,
+    *,
+    seed: int,
+    num_workers: int,
+    prefetch: int,
+  ):
+    self.steps_per_epoch = pipeline.steps_per_epoch(len(cache), global_batch)
+    self._it = pipeline.train_iterator(
+      cache,
+      global_batch_size=global_batch,
+      seed=seed,
+      sharding=sharding,
+      num_workers=num_workers,
+      prefetch=prefetch,
+    )
+
+  def __next__(self) -> dict:
+    batch = dict(next(self._it))
+    batch.pop("token", None)
+    return batch
+
+  def get_state(self) -> dict:
+    return self._it.get_state()
+
+  def set_state(self, state: dict) -> None:
+    self._it.set_state(state)
+
+  def close(self) -> None:
+    self._it.close()
+
+
+def with_trajectory_stats(
+  config: ml_collections.ConfigDict, cache: FeatureCache, *, progress: bool = True
+) -> ml_collections.ConfigDict:
+  """A copy of `config` whose `model.traj_mean`/`traj_std` are `data.traj_stats`' statistics.
+
+  `data.traj_stats`: "" the training split's own (computed from `cache`), "navtrain" the
+  published navtrain ones, or a `python -m drivefuture_jax.data.stats` file.
+  """
+  stats = resolve_stats(config.data.traj_stats, cache, progress=progress)
+  config = copy.deepcopy(config)
+  config.model.traj_mean = stats.mean
+  config.model.traj_std = stats.std
+  if progress and jax.process_index() == 0:
+    origin = config.data.traj_stats or f"feature cache of {cache.split}, {stats.num_scenes} scenes"
+    print(
+      f"trajectory statistics ({origin}): mean {stats.mean[0]:.4f} {stats.mean[1]:.4f}, "
+      f"std {stats.std[0]:.4f} {stats.std[1]:.4f} m per step",
+      flush=True,
+    )
+  return config
+
+
+def train_on(
+  config: ml_collections.ConfigDict,
+  workdir: str | os.PathLike,
+  make_data,
+  *,
+  mesh=None,
+  progress: bool = True,
+  max_steps: int | None = None,
+) -> TrainResult:
+  """Trains `config` in `workdir` on any data: `make_data(sharding, global_batch) -> TrainData`.
+
+  `config.model` is used as it is (its trajectory statistics included); `train` is this over
+  the feature cache, with the statistics resolved first.
+  """
+  return run_training(
+    workdir,
+    make_data,
+    init_model=lambda: build.build_model(config),
+    settings=build.train_settings(config),
+    schedule=build.diffusion_schedule(config),
+    loss=build.loss_config(config),
+    record=build.record(config),
+    mesh=mesh,
+    progress=progress,
+    max_steps=max_steps,
+  )
+
+
+def train(
+  config: ml_collections.ConfigDict,
+  workdir: str | os.PathLike,
+  *,
+  progress: bool = True,
+  max_steps: int | None = None,
+) -> TrainResult:
+  """Trains `config` on `config.data.train_split` in `workdir` (resuming when it has a run).
+
+  The trajectory statistics go into the model section of a copy of `config`, and so into the
+  run's config.json and its evaluation; the caller's config is not changed.
+  """
+  mesh_lib.maybe_initialize_distributed()
+  cache = open_feature_cache(config, config.data.train_split, progress=progress)
+  config = with_trajectory_stats(config, cache, progress=progress)
+  holder = {}
+
+  def make_data(sharding, global_batch):
+    holder["data"] = CacheTrainData(
+      cache,
+      sharding,
+      global_batch,
+      seed=config.seed,
+      num_workers=config.data.num_workers,
+      prefetch=config.data.prefetch,
+    )
+    return holder["data"]
+
+  try:
+    return train_on(config, workdir, make_data, progress=progress, max_steps=max_steps)
+  finally:
+    if "data" in holder:
+      holder["data"].close()
