@@ -32,8 +32,30 @@ def box_centroids(boxes: np.ndarray) -> np.ndarray:
   centroids.
   """
   boxes = np.asarray(boxes, dtype=np.float64)
-  polygons = shapely.polygons(nuplan_box_corners(*np.moveaxis(boxes, -1, 0)))
-  return shapely.get_coordinates(shapely.centroid(polygons)).reshape(boxes.shape[:-1] + (2,))
+  corners = nuplan_box_corners(*np.moveaxis(boxes, -1, 0)).reshape(-1, 4, 2)
+  # GEOS's `Centroid` of the closed ring p0 p1 p2 p3 p0: triangles fanned from p0, each adding
+  # sign * area2 * (sum of its vertices) in ring order, sign -1 for a counter-clockwise ring;
+  # the two triangles with a repeated p0 add zeros. Centroid = sum / 3 / area sum.
+  (x0, y0), (x1, y1), (x2, y2), (x3, y3) = np.moveaxis(corners, (1, 2), (0, 1))
+  a1 = (x1 - x0) * (y2 - y0) - (x2 - x0) * (y1 - y0)
+  a2 = (x2 - x0) * (y3 - y0) - (x3 - x0) * (y2 - y0)
+  ccw = (a1 > 0) & (a2 > 0)
+  sign = np.where(ccw, -1.0, 1.0)
+  s1, s2 = sign * a1, sign * a2
+  area = s1 + s2
+  with np.errstate(invalid="ignore", divide="ignore"):
+    out = np.stack(
+      [
+        (s1 * (x0 + x1 + x2) + s2 * (x0 + x2 + x3)) / 3 / area,
+        (s1 * (y0 + y1 + y2) + s2 * (y0 + y2 + y3)) / 3 / area,
+      ],
+      -1,
+    )
+  # Rings whose orientation the two signs do not settle (degenerate or non-finite boxes): GEOS.
+  odd = ~(ccw | ((a1 < 0) & (a2 < 0)))
+  if odd.any():
+    out[odd] = shapely.get_coordinates(shapely.centroid(shapely.polygons(corners[odd])))
+  return out.reshape(boxes.shape[:-1] + (2,))
 
 
 def _box_axes(corners: np.ndarray) -> np.ndarray:
