@@ -91,3 +91,33 @@ def test_spearman_matches_hand_ranks():
   # Ties take their average rank: ranks (1.5, 1.5, 3) vs (1, 2, 3).
   assert training.spearman([0, 0, 1], [1, 2, 3]) == pytest.approx(np.sqrt(3) / 2)
   assert np.isnan(training.spearman([1, 1, 1], [1, 2, 3]))
+
+
+@pytest.mark.slow
+def test_trained_scorer_ranks_held_out_candidates_better_than_chance(scorer_data, tmp_path):
+  """Train on synthetic_train, rank the vocabulary of synthetic_test scenes by selection score."""
+  data, vocab = scorer_data
+  paths = NavsimPaths.from_env()
+  build_cache("synthetic_test", SETTINGS, tmp_path / "cache", 0, paths=paths, progress=False)
+  targets.build_targets(
+    "synthetic_test", vocab, targets_dir=tmp_path / "targets", paths=paths, progress=False
+  )
+  held = training.ScorerData(
+    FeatureCache(tmp_path / "cache", split="synthetic_test"),
+    targets.TargetStore(tmp_path / "targets"),
+  )
+  cfg = training.ScorerTrainConfig(learning_rate=2e-3, batch_size=4, epochs=100, log_every=50)
+  scorer = model.build_scorer(TINY, seed=1)
+  final, _ = training.train_scorer(scorer, data, vocab.poses, cfg, max_steps=150)
+  graphdef, _ = nnx.split(scorer)
+  eval_step = jax.jit(training.make_scorer_eval_step(graphdef, config=cfg))
+  batch = held.batch(held.tokens)
+  out = eval_step(final.params, training.to_device(batch), jnp.asarray(vocab.poses))
+  shards = [held.store[t]["score"] for t in held.tokens]
+  rhos = [
+    training.spearman(np.asarray(out["selection_scores"][i]), shards[i])
+    for i in range(len(held.tokens))
+  ]
+  rhos = [r for r in rhos if np.isfinite(r)]
+  print(f"held-out Spearman: mean {np.mean(rhos):.3f} over {len(rhos)} scenes")
+  assert rhos and np.mean(rhos) > 0.2, rhos
