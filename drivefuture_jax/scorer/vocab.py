@@ -192,17 +192,21 @@ class KMeansResult:
   iterations: int
 
 
-def _nearest(x: np.ndarray, x_sq: np.ndarray, centres: np.ndarray, chunk: int):
-  """(index, squared distance) of each point's nearest centre, in chunks of `chunk` points."""
-  c_sq = np.einsum("kd,kd->k", centres, centres)
+def _nearest(x: np.ndarray, x32: np.ndarray, x_sq32: np.ndarray, centres: np.ndarray, chunk: int):
+  """(index, squared distance) of each point's nearest centre, in chunks of `chunk` points.
+
+  The search runs in float32 (one sgemm per chunk, twice the speed of float64; a near tie may
+  go either way), the returned distances are exact float64.
+  """
+  c32 = centres.astype(np.float32)
+  c_sq = np.einsum("kd,kd->k", c32, c32)
   index = np.empty(len(x), np.int64)
-  dist = np.empty(len(x), np.float64)
   for start in range(0, len(x), chunk):
     block = slice(start, start + chunk)
-    d = x_sq[block, None] - 2.0 * (x[block] @ centres.T) + c_sq
+    d = x_sq32[block, None] - 2.0 * (x32[block] @ c32.T) + c_sq
     index[block] = np.argmin(d, axis=1)
-    dist[block] = np.maximum(np.take_along_axis(d, index[block, None], 1)[:, 0], 0.0)
-  return index, dist
+  diff = x - centres[index]
+  return index, np.einsum("sd,sd->s", diff, diff)
 
 
 def kmeans_plusplus(
@@ -247,7 +251,7 @@ def kmeans(
   seed: int = 0,
   max_iters: int = 100,
   tol: float = 1e-6,
-  chunk: int = 4096,
+  chunk: int = 2048,
   progress: bool = False,
 ) -> KMeansResult:
   """Lloyd's k-means from a k-means++ seeding; reproducible for a given seed.
@@ -277,7 +281,8 @@ def kmeans(
     )
   rng = np.random.default_rng(seed)
   centres = kmeans_plusplus(x, k, rng, progress=progress)
-  x_sq = np.einsum("sd,sd->s", x, x)
+  x32 = x.astype(np.float32)
+  x_sq32 = np.einsum("sd,sd->s", x32, x32)
   dim = x.shape[1]
   flat = (np.arange(dim)[None, :]).astype(np.int64)
   inertia, previous = np.inf, np.inf
@@ -285,7 +290,7 @@ def kmeans(
   iterations = 0
   for _ in range(max_iters):
     iterations += 1
-    assignment, dist = _nearest(x, x_sq, centres, chunk)
+    assignment, dist = _nearest(x, x32, x_sq32, centres, chunk)
     inertia = float(dist.sum())
     counts = np.bincount(assignment, minlength=k)
     sums = np.bincount(
@@ -304,7 +309,7 @@ def kmeans(
     if done:
       break
   bar.close()
-  assignment, dist = _nearest(x, x_sq, centres, chunk)
+  assignment, dist = _nearest(x, x32, x_sq32, centres, chunk)
   return KMeansResult(centres, assignment, float(dist.sum()), iterations)
 
 
