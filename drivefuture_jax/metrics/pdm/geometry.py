@@ -517,18 +517,24 @@ def polyline_project(polyline: np.ndarray, points: np.ndarray) -> tuple[np.ndarr
   seg_len2 = np.maximum(np.sum(ab * ab, axis=-1), 1e-18)
   cum = np.concatenate([[0.0], np.cumsum(np.sqrt(np.sum(ab * ab, axis=-1)))])
   n_seg = len(a)
-  k = min(8, len(polyline))
   if n_seg <= 16 or len(flat) == 0:
     seg = np.broadcast_to(np.arange(n_seg), (len(flat), n_seg))
     along, dist = _project_on_segments(flat, a, ab, cum, seg_len2, seg)
     return along.reshape(shape), dist.reshape(shape)
-  dv, iv = cKDTree(polyline).query(flat, k=k)
-  bound = dv[:, 0] + 0.5 * np.sqrt(seg_len2.max()) + 1e-9
-  exact = dv[:, -1] > bound
-  seg = np.sort(np.concatenate([iv - 1, iv], axis=1).clip(0, n_seg - 1), axis=1)
-  along, dist = _project_on_segments(flat, a, ab, cum, seg_len2, seg)
-  if not exact.all():
-    rest = np.flatnonzero(~exact)
-    all_seg = np.broadcast_to(np.arange(n_seg), (len(rest), n_seg))
-    along[rest], dist[rest] = _project_on_segments(flat[rest], a, ab, cum, seg_len2, all_seg)
+  tree = cKDTree(polyline)
+  half_seg = 0.5 * np.sqrt(seg_len2.max())
+  along, dist = np.empty(len(flat)), np.empty(len(flat))
+  rest = np.arange(len(flat))
+  # 4 nearest vertices settle the points near the line; the others try 8, then every segment.
+  for k in (4, 8):
+    dv, iv = tree.query(flat[rest], k=k)
+    exact = dv[:, -1] > dv[:, 0] + half_seg + 1e-9
+    done = rest[exact]
+    seg = np.sort(np.concatenate([iv[exact] - 1, iv[exact]], axis=1).clip(0, n_seg - 1), axis=1)
+    along[done], dist[done] = _project_on_segments(flat[done], a, ab, cum, seg_len2, seg)
+    rest = rest[~exact]
+    if len(rest) == 0:
+      return along.reshape(shape), dist.reshape(shape)
+  all_seg = np.broadcast_to(np.arange(n_seg), (len(rest), n_seg))
+  along[rest], dist[rest] = _project_on_segments(flat[rest], a, ab, cum, seg_len2, all_seg)
   return along.reshape(shape), dist.reshape(shape)
