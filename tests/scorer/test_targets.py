@@ -116,6 +116,7 @@ def test_targets_equal_the_pdm_scorer_and_resume(world_paths, tmp_path):
     targets.TargetStore(out, other)
 
 
+@pytest.mark.slow
 def test_targets_in_worker_processes(world_paths, tmp_path):
   split = resolve_split("synthetic_train", world_paths)
   tokens = split.scene_loader(world_paths, sensors=False).tokens[:3]
