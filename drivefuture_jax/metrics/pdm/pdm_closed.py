@@ -388,6 +388,7 @@ class PDMClosedGenerator:
     self.path_set = PathSet(self.paths)
     self._approach = 2 * np.sqrt(config.accel_max * config.decel_max)
     self._unrolled = False
+    self._row_plans = {}
 
   def proposals(self) -> np.ndarray:
     """(P, proposal_poses + 1, 3) proposal poses (global rear axle, 0.1 s)."""
@@ -429,9 +430,19 @@ class PDMClosedGenerator:
     """Leading objects of step t for `rows` (`PDMGenerator._update_leading_agents`)."""
     obs = self.obs
     k = obs.sample(t)
-    path_of = self.path_of[rows]
+    key = (rows.start, rows.stop)
+    if key not in self._row_plans:
+      path_of = self.path_of[rows]
+      used = np.unique(path_of)
+      # The first row of each row's path and the row order, for the forward fill below.
+      self._row_plans[key] = (
+        path_of,
+        used,
+        np.searchsorted(path_of, path_of),
+        np.arange(len(path_of)),
+      )
+    path_of, used, first, order = self._row_plans[key]
     n = len(path_of)
-    used = path_of[np.flatnonzero(np.diff(path_of, prepend=-1))]  # path_of is sorted
     hits = obs.trees[k].query(self.corridors[used], predicate="intersects")
     keep = ~obs.collided[hits[1]]
     # Candidate pairs (path, object) in the occupancy map's query order: ties go to the first.
@@ -445,7 +456,9 @@ class PDMClosedGenerator:
       row, pair = np.nonzero(ahead)
       if len(row):
         # Polygon distances only where a proposal can take the object as its lead.
-        starts = np.diff(row, prepend=-1) != 0  # rows come sorted from np.nonzero
+        starts = np.empty(len(row), dtype=bool)  # rows come sorted from np.nonzero
+        starts[0] = True
+        np.not_equal(row[1:], row[:-1], out=starts[1:])
         need, slot = row[starts], np.cumsum(starts) - 1
         feet = ego_footprints(self.poses[rows, t - 1][need], self.vehicle)
         masked = np.full(ahead.shape, np.inf)
@@ -459,8 +472,6 @@ class PDMClosedGenerator:
         sets_speed = has & ~obs.is_red_light[obj]
     # NAVSIM fills one record per path, proposal after proposal: a field a proposal does not set
     # keeps the previous proposal's value (0 for the first). Forward fill within each path.
-    first = np.searchsorted(path_of, path_of)
-    order = np.arange(n)
     last_speed = np.maximum.accumulate(np.where(sets_speed, order, -1))
     last_free = np.maximum.accumulate(np.where(~has, order, -1))
     lead = self.lead[rows, t]
