@@ -78,6 +78,10 @@ def get_config() -> ml_collections.ConfigDict:
   t.lambda_plan = paper.LAMBDA_PLAN
   t.lambda_bev = paper.LAMBDA_BEV
   t.force_alpha_one = False
+  # implicit (adapter + LatentAlign, the paper's) | mse (regress the predicted future latent onto
+  # the pooled future BEV tokens: Table 4's MSE row, with model.use_interact=False)
+  t.future_supervision = "implicit"
+  t.lambda_future = 1.0  # weight of the MSE term
   t.latent_align_beta = paper.LATENT_ALIGN_BETA  # per epoch (design choice 3)
   t.latent_align_e0 = paper.LATENT_ALIGN_E0  # fraction of the epochs
   t.epochs = paper.EPOCHS

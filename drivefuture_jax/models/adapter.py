@@ -7,6 +7,8 @@ path from Z_hat, so the grounded condition is a pure selection of future evidenc
 
 from __future__ import annotations
 
+import math
+
 import jax
 import jax.numpy as jnp
 from flax import nnx
@@ -52,6 +54,45 @@ def planning_condition(
     return z_hat
   z_c = jnp.where(has_future[:, None, None], z_tilde, z_hat)
   return alpha * z_c + (1.0 - alpha) * z_hat
+
+
+def pooled_grid(bev_grid: tuple[int, int], num_queries: int) -> tuple[int, int]:
+  """The (gh, gw) grid of K = gh * gw cells that the (Hq, Wq) BEV query grid pools onto evenly.
+
+  Of the factorisations with gh | Hq and gw | Wq, the one closest in aspect to the BEV grid (the
+  paper's q_s in {4, 16, 64} on its 8 x 8 grid: 2 x 2, 4 x 4, 8 x 8).
+  """
+  hq, wq = bev_grid
+  options = [
+    (gh, num_queries // gh)
+    for gh in range(1, num_queries + 1)
+    if num_queries % gh == 0 and hq % gh == 0 and wq % (num_queries // gh) == 0
+  ]
+  if not options:
+    raise ValueError(
+      f"{num_queries} future queries (model.wm_queries) do not tile the {hq} x {wq} BEV query "
+      "grid (model.bev_grid), which the MSE future target pools onto; choose wm_queries = gh * gw "
+      f"with gh dividing {hq} and gw dividing {wq}"
+    )
+  return min(options, key=lambda g: abs(math.log(g[0] / g[1]) - math.log(hq / wq)))
+
+
+def pooled_future_target(z_future: Array, bev_grid: tuple[int, int], num_queries: int) -> Array:
+  """The MSE ablation's regression target: the future BEV tokens averaged onto K cells.
+
+  Args:
+    z_future: (B, Hq * Wq, D) future BEV tokens, row-major over the BEV query grid.
+    bev_grid: (Hq, Wq).
+    num_queries: K, the predicted future latent's tokens.
+
+  Returns:
+    (B, K, D): cell k of the `pooled_grid` (row-major) is the mean of the tokens it covers.
+  """
+  hq, wq = bev_grid
+  gh, gw = pooled_grid(bev_grid, num_queries)
+  b, _, d = z_future.shape
+  z = z_future.reshape(b, gh, hq // gh, gw, wq // gw, d)
+  return z.mean(axis=(2, 4)).reshape(b, gh * gw, d)
 
 
 def latent_align_alpha(

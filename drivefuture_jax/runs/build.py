@@ -26,7 +26,7 @@ from drivefuture_jax.diffusion.sampler import SamplerConfig, stepper_from_name
 from drivefuture_jax.diffusion.schedules import DDPMSchedule
 from drivefuture_jax.models import drivefuture
 from drivefuture_jax.training.loop import TrainSettings
-from drivefuture_jax.training.loss import LossConfig
+from drivefuture_jax.training.loss import LossConfig, check_future_supervision
 from drivefuture_jax.training.optimizer import OptimizerSettings
 
 DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
@@ -110,10 +110,22 @@ def sampler_config(config: ml_collections.ConfigDict) -> SamplerConfig:
 
 
 def loss_config(config: ml_collections.ConfigDict) -> LossConfig:
-  """The objective's settings from the `train` section."""
-  t = config.train
+  """The objective's settings from the `train` section, checked against the model's switches."""
+  t, m = config.train, config.model
+  check_future_supervision(
+    use_wm=bool(m.use_wm),
+    use_wm_to_dit=bool(m.use_wm_to_dit),
+    use_interact=bool(m.use_interact),
+    future_supervision=t.future_supervision,
+  )
   return LossConfig(
-    p_gt=t.p_gt, p_kin=t.p_kin, p_null=t.p_null, lambda_plan=t.lambda_plan, lambda_bev=t.lambda_bev
+    p_gt=t.p_gt,
+    p_kin=t.p_kin,
+    p_null=t.p_null,
+    lambda_plan=t.lambda_plan,
+    lambda_bev=t.lambda_bev,
+    future_supervision=t.future_supervision,
+    lambda_future=float(t.lambda_future),
   )
 
 

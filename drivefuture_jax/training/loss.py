@@ -17,13 +17,16 @@ import optax
 
 from drivefuture_jax import paper
 from drivefuture_jax.diffusion.schedules import DDPMSchedule
-from drivefuture_jax.models.adapter import planning_condition
+from drivefuture_jax.models.adapter import planning_condition, pooled_future_target
 from drivefuture_jax.models.drivefuture import DriveFuture
 from drivefuture_jax.models.trajectory_tokenizer import kinematic_rollout, trajectory_to_action
 
 Array = jax.Array
 
 SOURCE_GT, SOURCE_KIN, SOURCE_NULL = 0, 1, 2
+FUTURE_SUPERVISION = ("implicit", "mse")
+"""How the predicted future latent learns from the future frame: through the adapter and
+LatentAlign (the paper's), or by regression onto the pooled future BEV tokens (Table 4, MSE)."""
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -35,11 +38,47 @@ class LossConfig:
   p_null: float = paper.P_NULL
   lambda_plan: float = paper.LAMBDA_PLAN
   lambda_bev: float = paper.LAMBDA_BEV
+  future_supervision: str = "implicit"
+  lambda_future: float = 1.0
 
   def __post_init__(self):
     probs = (self.p_gt, self.p_kin, self.p_null)
     if min(probs) < 0 or abs(sum(probs) - 1.0) > 1e-6:
       raise ValueError(f"p_gt, p_kin, p_null must be >= 0 and sum to 1, got {probs}")
+    if self.future_supervision not in FUTURE_SUPERVISION:
+      raise ValueError(
+        f"train.future_supervision must be one of {FUTURE_SUPERVISION}, got "
+        f"{self.future_supervision!r}"
+      )
+    if self.lambda_future < 0:
+      raise ValueError(f"train.lambda_future must be >= 0, got {self.lambda_future}")
+
+
+def check_future_supervision(
+  *, use_wm: bool, use_wm_to_dit: bool, use_interact: bool, future_supervision: str
+) -> None:
+  """Refuses the combinations that would train a world model nothing learns from.
+
+  With implicit supervision the world model learns only through the planner's condition, so
+  `use_wm=True, use_wm_to_dit=False` would train it on nothing; with MSE supervision it learns
+  from the regression (the classic "future as a prediction target" world model), so that
+  combination is the auxiliary-task ablation. The MSE row replaces the adapter's implicit
+  constraint, so it does not combine with `use_interact`.
+  """
+  if not use_wm:
+    return
+  if future_supervision == "implicit" and not use_wm_to_dit:
+    raise ValueError(
+      "model.use_wm=True with model.use_wm_to_dit=False trains a world model whose output "
+      "nothing uses under implicit future supervision; set model.use_wm=False (no world "
+      "model), model.use_wm_to_dit=True, or train.future_supervision='mse' (the world model as "
+      "an auxiliary prediction target)"
+    )
+  if future_supervision == "mse" and use_interact:
+    raise ValueError(
+      "train.future_supervision='mse' replaces the implicit constraint of the future alignment "
+      "adapter (paper Table 4, row MSE); set model.use_interact=False with it"
+    )
 
 
 @chex.dataclass(frozen=True)
@@ -116,24 +155,37 @@ def drivefuture_loss(
     cfg: loss settings.
 
   Returns:
-    (loss, metrics) with metrics loss, plan, bev, alpha.
+    (loss, metrics) with metrics loss, plan, bev, alpha, and future (the MSE term) under
+    `future_supervision="mse"`.
   """
+  check_future_supervision(
+    use_wm=model.use_wm,
+    use_wm_to_dit=model.use_wm_to_dit,
+    use_interact=model.use_interact,
+    future_supervision=cfg.future_supervision,
+  )
   k_src, k_t, k_eps = jax.random.split(key, 3)
   b = batch.trajectory.shape[0]
   z_t, bev_logits = model.encode(batch.images, batch.status)
   l_bev = bev_cross_entropy(bev_logits, batch.bev_labels)
+  extra = {}
 
   z_cond = None
   if model.use_wm:
     e_tau = trajectory_intent(model, batch, sample_sources(k_src, b, cfg))
     z_hat = model.world_model(z_t, e_tau)
     z_tilde = None
-    if model.use_interact:
+    if model.use_interact or cfg.future_supervision == "mse":
       z_future = jax.lax.stop_gradient(model.encode_future(batch.future_images))
+    if model.use_interact:
       z_tilde = model.adapter(z_hat, z_future)
-    z_cond = planning_condition(z_hat, z_tilde, batch.has_future, alpha)
-    if not model.use_wm_to_dit:
-      z_cond = None
+    if cfg.future_supervision == "mse":
+      target = pooled_future_target(z_future, model.encoder.bev_grid, z_hat.shape[1])
+      per_sample = jnp.mean((z_hat.astype(jnp.float32) - target.astype(jnp.float32)) ** 2, (1, 2))
+      weight = batch.has_future.astype(jnp.float32)
+      extra["future"] = jnp.sum(per_sample * weight) / jnp.maximum(weight.sum(), 1.0)
+    if model.use_wm_to_dit:
+      z_cond = planning_condition(z_hat, z_tilde, batch.has_future, alpha)
 
   a0 = trajectory_to_action(batch.trajectory, model.traj_mean, model.traj_std)
   t = jax.random.randint(k_t, (b,), 0, schedule.num_train_timesteps)
@@ -142,4 +194,6 @@ def drivefuture_loss(
   eps_hat = model.planner(a_s, t, z_t, z_cond)
   l_plan = jnp.mean((eps - eps_hat) ** 2)
   loss = cfg.lambda_plan * l_plan + cfg.lambda_bev * l_bev
-  return loss, {"loss": loss, "plan": l_plan, "bev": l_bev, "alpha": jnp.asarray(alpha)}
+  if "future" in extra:
+    loss = loss + cfg.lambda_future * extra["future"]
+  return loss, {"loss": loss, "plan": l_plan, "bev": l_bev, "alpha": jnp.asarray(alpha), **extra}

@@ -139,9 +139,10 @@ def test_navtrain_shapes_with_eval_shape():
   "overrides",
   [
     ["model.use_wm=False"],
-    ["model.use_wm_to_dit=False"],
     ["model.use_interact=False"],
     ["model.action_tokens='per_step'"],
+    ["train.future_supervision='mse'", "model.use_interact=False"],
+    ["train.future_supervision='mse'", "model.use_interact=False", "model.use_wm_to_dit=False"],
   ],
 )
 def test_ablation_switches_build_and_trace(overrides):
@@ -159,7 +160,7 @@ def test_ablation_switches_build_and_trace(overrides):
       jax.random.key(0),
       alpha=0.5,
       schedule=DDPMSchedule(),
-      cfg=LossConfig(),
+      cfg=build.loss_config(config),
     )[0]
 
   assert jax.eval_shape(loss, params).shape == ()
