@@ -68,3 +68,13 @@ def test_bad_fields_name_the_section():
   del c.scorer
   with pytest.raises(KeyError, match="scorer_navtrain.py"):
     runs_scorer.scorer_settings(c)
+
+
+def test_command_line_overrides_reach_the_settings():
+  from drivefuture_jax.runs.configs import load_config
+
+  c = load_config(
+    CONFIGS / "scorer_demo.py", ["scorer.train.epochs=3", "scorer.candidates=proposals+vocab"]
+  )
+  s = runs_scorer.scorer_settings(c)
+  assert (s.train.epochs, s.candidates) == (3, "proposals+vocab")
