@@ -334,6 +334,13 @@ def closed_loop_observation(
 # Proposals
 
 
+# The lead search's shorter paths (`PDMClosedGenerator._init_prefixes`): cut this far (m) past
+# the corridor, the rest boxed in chunks of this many segments; margin (m) of the distance bound.
+_PREFIX_CUT = 30.0
+_PREFIX_CHUNK = 16
+_PREFIX_BOUND_MARGIN = 1e-3
+
+
 class PDMClosedGenerator:
   """Unrolls PDM-Closed's IDM proposals (`PDMGenerator`), then extends the selected one.
 
@@ -389,6 +396,55 @@ class PDMClosedGenerator:
     self._approach = 2 * np.sqrt(config.accel_max * config.decel_max)
     self._unrolled = False
     self._row_plans = {}
+    self._init_prefixes(horizon)
+
+  def _init_prefixes(self, horizon: float) -> None:
+    """Shorter paths for the centroid projections of the lead search (`_locate`).
+
+    GEOS projects a point on the first segment at the smallest distance and measures the length
+    before it in segment order, so a path cut after that segment gives the same progress bit for
+    bit. A candidate object meets the corridor: its centroid is within its reach (farthest
+    vertex) plus the corridor's half diagonal of the corridor's path piece, so the nearest
+    segment lies before the cut whenever the rest of the path, boxed in chunks, is farther.
+    """
+    obs = self.obs
+    cents = obs.centroids
+    self._centroid_xy = shapely.get_coordinates(cents.reshape(-1)).reshape(cents.shape + (2,))
+    n_obj = cents.shape[1]
+    reach = np.zeros(n_obj)
+    if n_obj:
+      xy, owner = shapely.get_coordinates(obs.polygons[0], return_index=True)
+      np.maximum.at(reach, owner, np.hypot(*(xy - self._centroid_xy[0, owner]).T))
+    # Margin of the bound: far above the rounding of GEOS's distances and of the forecast's
+    # translated centroids (the reach is measured at sample 0).
+    self._reach = reach + self.vehicle.width / 2 * np.sqrt(2.0) + _PREFIX_BOUND_MARGIN
+    self._prefixes = []
+    for i, path in enumerate(self.paths):
+      s0 = self.progress[self.path_of == i, 0][0]
+      cut = int(np.searchsorted(path.progress, s0 + horizon + _PREFIX_CUT, side="right"))
+      if cut >= len(path.progress) - 1:
+        self._prefixes.append(None)
+        continue
+      xy = path.discrete[:, :2]
+      chunks = [xy[c : c + _PREFIX_CHUNK + 1] for c in range(cut, len(xy) - 1, _PREFIX_CHUNK)]
+      lo = np.array([c.min(axis=0) for c in chunks])
+      hi = np.array([c.max(axis=0) for c in chunks])
+      self._prefixes.append((shapely.linestrings(xy[: cut + 1]), lo, hi))
+
+  def _locate(self, k: int, owner: np.ndarray, cand: np.ndarray) -> np.ndarray:
+    """Progress of the centroids of objects `cand` at sample k along paths `owner` (GEOS)."""
+    lines = self.linestrings[owner]
+    xy = self._centroid_xy[k, cand]
+    for i, prefix in enumerate(self._prefixes):
+      sel = np.flatnonzero(owner == i)
+      if prefix is None or len(sel) == 0:
+        continue
+      line, lo, hi = prefix
+      # Distance of each centroid to each box of the cut-off rest (0 inside a box).
+      gap = np.maximum(np.maximum(lo[None] - xy[sel, None], xy[sel, None] - hi[None]), 0.0)
+      far = np.hypot(gap[..., 0], gap[..., 1]).min(axis=1) > self._reach[cand[sel]]
+      lines[sel[far]] = line
+    return shapely.line_locate_point(lines, self.obs.centroids[k, cand])
 
   def proposals(self) -> np.ndarray:
     """(P, proposal_poses + 1, 3) proposal poses (global rear axle, 0.1 s)."""
@@ -451,7 +507,7 @@ class PDMClosedGenerator:
     has = sets_speed = np.zeros(n, dtype=bool)
     gap = speed = np.zeros(n)
     if len(cand):
-      progress = shapely.line_locate_point(self.linestrings[owner], obs.centroids[k, cand])
+      progress = self._locate(k, owner, cand)
       ahead = (path_of[:, None] == owner[None]) & (progress[None] > current[:, None])
       row, pair = np.nonzero(ahead)
       if len(row):
