@@ -200,6 +200,13 @@ def segments_intersect(a0, a1, b0, b1) -> np.ndarray:
 # Polygons
 
 
+def _allclose(x: np.ndarray, y: np.ndarray) -> bool:
+  """`np.allclose(x, y)` (rtol 1e-5, atol 1e-8) of two points, without its per-call overhead."""
+  with np.errstate(invalid="ignore"):
+    close = (np.abs(x - y) <= 1e-8 + 1e-5 * np.abs(y)) & np.isfinite(y) | (x == y)
+  return bool(close.all())
+
+
 def pad_polygons(rings: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
   """Packs closed rings into a padded edge array.
 
@@ -221,7 +228,7 @@ def pad_polygons(rings: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
       part = part[~np.isnan(part[:, 0])]
       if len(part) < 3:
         continue
-      closed = np.vstack([part, part[:1]]) if not np.allclose(part[0], part[-1]) else part
+      closed = part if _allclose(part[0], part[-1]) else np.vstack([part, part[:1]])
       edges.append(np.concatenate([closed[:-1], closed[1:]], axis=1))
     all_edges.append(np.concatenate(edges, axis=0) if edges else np.zeros((0, 4)))
   n = len(all_edges)
