@@ -11,6 +11,7 @@ Shapes: P proposals, T = 41 simulated states, A agents, N polygons, K TTC look-a
 from __future__ import annotations
 
 import functools
+import warnings
 
 import numpy as np
 from scipy.signal import savgol_filter
@@ -153,21 +154,31 @@ def _box_contacts(ego, agents, origin, vehicle=PACIFICA):
   """
   _, p, n = ego.shape
   a = agents.shape[-1]
-  # Laid out (S, A, P): the proposal axis, the longest, is innermost.
-  ex = (ego[0].T - origin[0]).astype(np.float32)[:, None, :]
-  ey = (ego[1].T - origin[1]).astype(np.float32)[:, None, :]
-  qx = (agents[0] - origin[0]).astype(np.float32)[:, :, None]
-  qy = (agents[1] - origin[1]).astype(np.float32)[:, :, None]
-  reach = (agents[2] + (0.5 * np.hypot(vehicle.length, vehicle.width) + _PREFILTER_MARGIN)) ** 2
-  dx = ex - qx
-  dy = ey - qy
+  radius = agents[2] + (0.5 * np.hypot(vehicle.length, vehicle.width) + _PREFILTER_MARGIN)
+  # (step, agent) pairs whose circle reaches the box around all proposals' centres at the step;
+  # the others meet no proposal (a margin far above rounding keeps this conservative).
+  with np.errstate(invalid="ignore"), warnings.catch_warnings():
+    warnings.simplefilter("ignore", RuntimeWarning)  # steps without a centre to test
+    lo_x, hi_x = np.nanmin(ego[0], axis=0)[:, None], np.nanmax(ego[0], axis=0)[:, None]
+    lo_y, hi_y = np.nanmin(ego[1], axis=0)[:, None], np.nanmax(ego[1], axis=0)[:, None]
+    gx = np.maximum(np.maximum(lo_x - agents[0], agents[0] - hi_x), 0.0)
+    gy = np.maximum(np.maximum(lo_y - agents[1], agents[1] - hi_y), 0.0)
+    st, sa = np.nonzero(gx * gx + gy * gy <= (radius + _PREFILTER_MARGIN) ** 2)
+  # The single-precision test over (pair, P): the proposal axis, the longest, is innermost.
+  ex = (ego[0].T - origin[0]).astype(np.float32)
+  ey = (ego[1].T - origin[1]).astype(np.float32)
+  qx = (agents[0] - origin[0]).astype(np.float32)[st, sa, None]
+  qy = (agents[1] - origin[1]).astype(np.float32)[st, sa, None]
+  reach = (radius**2).astype(np.float32)[st, sa, None]
+  dx = ex[st] - qx
+  dy = ey[st] - qy
   np.square(dx, out=dx)
   np.square(dy, out=dy)
   dx += dy
-  flat = np.flatnonzero(dx <= reach.astype(np.float32)[:, :, None])
-  fa, ip = np.divmod(flat, p)
-  it = fa // a
-  ia = fa - it * a
+  flat = np.flatnonzero(dx <= reach)
+  pair, ip = np.divmod(flat, p)
+  it, ia = st[pair], sa[pair]
+  fa = it * a + ia
   fe = ip * n + it
   e = ego.reshape(4, -1)
   q = agents.reshape(7, -1)
