@@ -37,7 +37,8 @@ from drivefuture_jax.runs.configs import (
   load_run_config,
   split_overrides,
 )
-from drivefuture_jax.runs.evaluation import BASELINES, evaluate_planner, resolve_checkpoint
+from drivefuture_jax.runs.evaluation import BASELINES, evaluate_planner
+from drivefuture_jax.runs.restore import resolve_checkpoint
 from drivefuture_jax.training.checkpointing import CheckpointError
 from drivefuture_jax.training.compile_cache import enable_compilation_cache
 

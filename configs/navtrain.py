@@ -96,6 +96,9 @@ def get_config() -> ml_collections.ConfigDict:
   t.checkpoint_keep = 3
   t.checkpoint_every_epochs = 1
   t.log_every = 50
+  # a run (or <run>/checkpoints/<step>) to start from: matching parameters copied (e.g. a planner
+  # trained with model.use_wm=False), new ones initialised, optimizer fresh
+  t.init_from = ""
   t.wandb_project = ""  # a Weights & Biases project to log to (needs `pip install wandb`)
 
   # ---- data ----------------------------------------------------------------------------------

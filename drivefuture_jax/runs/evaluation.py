@@ -17,8 +17,6 @@ so a rerun continues where an interrupted one stopped. Each token's noise comes 
 
 from __future__ import annotations
 
-import copy
-import dataclasses
 import json
 import os
 import pathlib
@@ -27,9 +25,7 @@ from collections.abc import Mapping
 
 import jax
 import jax.numpy as jnp
-import ml_collections
 import numpy as np
-from flax import nnx
 
 from drivefuture_jax import viz
 from drivefuture_jax.data import pipeline
@@ -39,78 +35,14 @@ from drivefuture_jax.diffusion.sampler import make_sample_fn
 from drivefuture_jax.metrics.pdm import caching, scorer
 from drivefuture_jax.metrics.pdm.split_scoring import METRICS, score_predictions
 from drivefuture_jax.metrics.submission import write_submission
-from drivefuture_jax.models.drivefuture import DriveFuture
 from drivefuture_jax.models.trajectory_tokenizer import kinematic_rollout
 from drivefuture_jax.progress import progress_bar
 from drivefuture_jax.runs import build
 from drivefuture_jax.runs.cache import open_feature_cache
-from drivefuture_jax.runs.configs import load_run_config
+from drivefuture_jax.runs.restore import LoadedModel, load_trained_model
 from drivefuture_jax.training import mesh as mesh_lib
-from drivefuture_jax.training.checkpointing import CheckpointError, check_config_matches
-from drivefuture_jax.training.loop import restore_params
 
 BASELINES = ("constant_velocity", "kinematic", "human")
-
-
-@dataclasses.dataclass(frozen=True)
-class LoadedModel:
-  graphdef: nnx.GraphDef
-  params: nnx.State
-  config: ml_collections.ConfigDict
-  workdir: pathlib.Path
-  step: int
-
-
-def resolve_checkpoint(workdir=None, checkpoint=None) -> tuple[pathlib.Path, int | None]:
-  """(workdir, step) from `--workdir DIR` (latest step) or `--checkpoint DIR/checkpoints/STEP`."""
-  if checkpoint is not None:
-    path = pathlib.Path(checkpoint)
-    if not path.is_dir() or not path.name.isdigit() or path.parent.name != "checkpoints":
-      raise CheckpointError(
-        f"--checkpoint {path} is not a checkpoint folder <workdir>/checkpoints/<step>"
-      )
-    return path.parent.parent, int(path.name)
-  if workdir is None:
-    raise CheckpointError("give --workdir (a training run) or --checkpoint, or --baseline NAME")
-  path = pathlib.Path(workdir)
-  if not path.is_dir():
-    raise CheckpointError(
-      f"workdir {path} does not exist; train first: python train.py "
-      f"--config configs/demo.py --workdir {path}"
-    )
-  return path, None
-
-
-def load_trained_model(
-  workdir=None, checkpoint=None, config=None, *, use_ema: bool = True
-) -> LoadedModel:
-  """Restores a trained model.
-
-  Args:
-    workdir: a training run (its latest checkpoint), or
-    checkpoint: `<workdir>/checkpoints/<step>`.
-    config: the run's config; default its saved config.json. A config whose model or diffusion
-      section differs from the run's is refused, except for the trajectory statistics: those
-      are the run's (training computed them), whatever `config` says.
-    use_ema: take the EMA parameters when the run kept them.
-  """
-  run, step = resolve_checkpoint(workdir, checkpoint)
-  saved = load_run_config(run)
-  if config is None:
-    config = saved
-  else:
-    config = copy.deepcopy(config)
-    config.model.traj_mean = tuple(saved.model.traj_mean)
-    config.model.traj_std = tuple(saved.model.traj_std)
-    check_config_matches(run, build.record(config))
-  kwargs = build.model_kwargs(config)
-  graphdef, abstract_params = nnx.split(
-    nnx.eval_shape(lambda: DriveFuture(**kwargs, rngs=nnx.Rngs(0)))
-  )
-  params, step = restore_params(
-    run, abstract_params, build.train_settings(config), step=step, use_ema=use_ema
-  )
-  return LoadedModel(graphdef, params, config, run, int(step))
 
 
 def token_keys(tokens, seed: int) -> jax.Array:

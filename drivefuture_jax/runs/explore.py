@@ -49,9 +49,9 @@ from drivefuture_jax.diffusion.sampler import (
 from drivefuture_jax.diffusion.schedules import DDPMSchedule
 from drivefuture_jax.metrics.pdm import caching, scorer
 from drivefuture_jax.models.trajectory_tokenizer import kinematic_rollout
-from drivefuture_jax.runs import build
-from drivefuture_jax.runs import evaluation as run_evaluation
+from drivefuture_jax.runs import build, restore
 from drivefuture_jax.runs.configs import config_file, load_config
+from drivefuture_jax.runs.restore import has_checkpoint
 from drivefuture_jax.runs.training import train
 
 
@@ -249,7 +249,7 @@ class Planner:
 
 def load_trained_model(workdir: str | os.PathLike, config=None, *, use_ema: bool = True) -> Planner:
   """The latest checkpoint of a training run, as evaluate.py loads it
-  (`drivefuture_jax.runs.evaluation.load_trained_model`).
+  (`drivefuture_jax.runs.restore.load_trained_model`).
 
   Args:
     workdir: the run folder (checkpoints/, config.json).
@@ -262,14 +262,9 @@ def load_trained_model(workdir: str | os.PathLike, config=None, *, use_ema: bool
   Raises:
     CheckpointError: no run or checkpoint there, or one that does not match the config.
   """
-  loaded = run_evaluation.load_trained_model(workdir, config=config, use_ema=use_ema)
+  loaded = restore.load_trained_model(workdir, config=config, use_ema=use_ema)
   source = f"checkpoint {loaded.workdir} step {loaded.step}"
   return Planner(loaded.graphdef, loaded.params, loaded.config, source, loaded.step)
-
-
-def _has_checkpoint(workdir: pathlib.Path) -> bool:
-  ckpt = workdir / "checkpoints"
-  return ckpt.is_dir() and any(p.name.isdigit() for p in ckpt.iterdir())
 
 
 def load_planner(settings: ExploreSettings) -> Planner:
@@ -283,7 +278,7 @@ def load_planner(settings: ExploreSettings) -> Planner:
     The planner; `source` says which of the three it is.
   """
   workdir = settings.path(settings.workdir)
-  if _has_checkpoint(workdir):
+  if has_checkpoint(workdir):
     return load_trained_model(workdir)
   config = load_config(settings.config_path())
   if settings.train_steps > 0:

@@ -9,15 +9,22 @@ from __future__ import annotations
 
 import copy
 import os
+import pathlib
 
 import jax
 import ml_collections
+from flax import nnx
 
 from drivefuture_jax.data import pipeline
 from drivefuture_jax.data.cache import FeatureCache
 from drivefuture_jax.data.stats import resolve_stats
 from drivefuture_jax.runs import build
 from drivefuture_jax.runs.cache import open_feature_cache
+from drivefuture_jax.runs.restore import (
+  has_checkpoint,
+  warm_start_params,
+  write_warm_start_report,
+)
 from drivefuture_jax.training import mesh as mesh_lib
 from drivefuture_jax.training.loop import TrainResult, run_training
 
@@ -94,12 +101,29 @@ def train_on(
   """Trains `config` in `workdir` on any data: `make_data(sharding, global_batch) -> TrainData`.
 
   `config.model` is used as it is (its trajectory statistics included); `train` is this over
-  the feature cache, with the statistics resolved first.
+  the feature cache, with the statistics resolved first. A new run with `train.init_from` starts
+  from that run's parameters where they match (`runs.restore.warm_start_params`), with a fresh
+  optimizer; the table of copied and new arrays is printed and kept in warm_start.json.
   """
+  workdir = pathlib.Path(workdir)
+
+  def init_model():
+    model = build.build_model(config)
+    if not config.train.init_from or has_checkpoint(workdir):
+      return model
+    graphdef, params = nnx.split(model)
+    params, report = warm_start_params(params, config.train.init_from)
+    if jax.process_index() == 0:
+      workdir.mkdir(parents=True, exist_ok=True)
+      write_warm_start_report(workdir, report)
+      if progress:
+        print(report.table(), flush=True)
+    return nnx.merge(graphdef, params)
+
   return run_training(
     workdir,
     make_data,
-    init_model=lambda: build.build_model(config),
+    init_model=init_model,
     settings=build.train_settings(config),
     schedule=build.diffusion_schedule(config),
     loss=build.loss_config(config),

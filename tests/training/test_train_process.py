@@ -79,7 +79,7 @@ def runs(tiny_world, tmp_path_factory):
 
 
 def test_sigterm_saves_and_resume_is_bit_identical(runs):
-  from drivefuture_jax.runs.evaluation import load_trained_model
+  from drivefuture_jax.runs.restore import load_trained_model
 
   assert "stopped by signal" in runs["kill_output"], runs["kill_output"][-2000:]
   full_steps = _steps(runs["full"])
