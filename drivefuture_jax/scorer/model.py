@@ -26,9 +26,10 @@ job that needs no planner checkpoint. The cost is one more backbone pass per sce
 small beside the planner's 100 proposals x denoising steps. Sharing remains possible without a
 change here: `score(context, candidates)` takes any `SceneContext` of (B, N, D) tokens.
 
-Self-attention over K = 16,384 candidates would need a K x K weight matrix per head and scene;
-it runs in query blocks of `attention_block` (each block recomputed in the backward pass), so
-memory grows with K x block, not K^2.
+Self-attention over K = 16,384 candidates would need a K x K weight matrix per head and scene,
+and cross-attention to 2,048 image tokens a K x 2,048 one (12 GB per layer at batch 22 and
+K = 8,192); both run in query blocks of `attention_block`, each block recomputed in the backward
+pass, so memory grows with block x keys, not K x keys.
 
 Shapes by name: B scenes, K candidates, T10 = 40 poses, N scene tokens, D width, H heads.
 """
@@ -80,7 +81,9 @@ class ScorerModelConfig:
       `TransformerDecoderLayer` in GTRS).
     num_poses: T10, poses per candidate.
     status_dim: ego status width.
-    attention_block: queries per block of the candidates' self-attention (0: one block).
+    attention_block: queries per block of the candidates' attention (0: one block).
+    remat: recompute each candidate layer and the heads in the backward pass instead of keeping
+      their (B, K, ffn_dim) activations (GTRS sizes: 41 GiB -> see `model` docstring).
     dtype: compute dtype name ("float32" or "bfloat16"); parameters are float32.
   """
 
@@ -101,6 +104,7 @@ class ScorerModelConfig:
   num_poses: int = 40
   status_dim: int = 8
   attention_block: int = 1024
+  remat: bool = True
   dtype: str = "bfloat16"
 
   def __post_init__(self):
@@ -154,16 +158,28 @@ def blockwise_attention(q: Array, k: Array, v: Array, *, block: int, dtype=jnp.f
   return jnp.moveaxis(out, 0, 1).reshape(g, n * block, *q.shape[2:])[:, :nq]
 
 
+def _call(module: nnx.Module, remat: bool, *args):
+  """module(*args), recomputed in the backward pass when `remat` (modules hold only params)."""
+  if not remat:
+    return module(*args)
+  graphdef, state = nnx.split(module)
+  return jax.checkpoint(lambda st, *a: nnx.merge(graphdef, st)(*a))(state, *args)
+
+
 def _heads(x: Array, num_heads: int) -> Array:
   return x.reshape(*x.shape[:-1], num_heads, x.shape[-1] // num_heads)
 
 
-def candidate_self_attention(attn: MultiHeadAttention, x: Array, block: int) -> Array:
-  """Self-attention of a `MultiHeadAttention` over candidates x (G, K, D), in query blocks."""
+def candidate_attention(attn: MultiHeadAttention, x: Array, k: Array, v: Array, block: int):
+  """Candidates x (G, K, D) attending keys/values (G, M, H, Dh) of `attn`, in query blocks."""
   q = _heads(attn.query(x), attn.num_heads)
-  k, v = attn.kv(x)
   out = blockwise_attention(q, k, v, block=block, dtype=attn.dtype)
   return attn.out(out.reshape(*out.shape[:-2], -1))
+
+
+def candidate_self_attention(attn: MultiHeadAttention, x: Array, block: int) -> Array:
+  """Self-attention of a `MultiHeadAttention` over candidates x (G, K, D), in query blocks."""
+  return candidate_attention(attn, x, *attn.kv(x), block)
 
 
 class CandidateEncoderLayer(nnx.Module):
@@ -185,8 +201,8 @@ class CandidateEncoderLayer(nnx.Module):
 class CandidateDecoderLayer(nnx.Module):
   """Pre-LN decoder layer over candidates: [self-attention], cross-attention to the scene, FFN.
 
-  The same structure as `layers.DecoderLayer`, with the self-attention in query blocks (K is
-  large) and optional.
+  The same structure as `layers.DecoderLayer`, with both attentions in query blocks (K is large)
+  and the self-attention optional.
   """
 
   def __init__(
@@ -214,7 +230,7 @@ class CandidateDecoderLayer(nnx.Module):
     """x: (B, K, D); scene keys/values (B, N, H, Dh) -> (B, K, D)."""
     if self.self_attention:
       x = x + candidate_self_attention(self.self_attn, self.norm_self(x), self.block)
-    x = x + self.cross_attn.attend(self.norm_cross(x), k, v)
+    x = x + candidate_attention(self.cross_attn, self.norm_cross(x), k, v, self.block)
     return x + self.ffn(self.norm_ffn(x))
 
 
@@ -233,6 +249,26 @@ class MLPHead(nnx.Module):
     for layer in self.hidden:
       x = jax.nn.relu(layer(x))
     return self.out(x)[..., 0]
+
+
+class ScorerHeads(nnx.Module):
+  """One MLP head per sub-metric (one hidden layer) and the imitation head (two), as GTRS."""
+
+  def __init__(self, d_model: int, hidden: int, *, rngs: nnx.Rngs, dtype):
+    self.metrics = nnx.Dict(
+      {k: MLPHead(d_model, hidden, 1, rngs=rngs, dtype=dtype) for k in METRICS}
+    )
+    self.imitation = MLPHead(d_model, hidden, 2, rngs=rngs, dtype=dtype)
+
+  def __call__(self, x: Array, *, remat: bool = False) -> dict[str, Array]:
+    """x: (B, K, D) -> `METRICS` and `IMITATION` logits (B, K).
+
+    With `remat` each head is recomputed on its own in the backward pass, so only one head's
+    (B, K, hidden) activations are alive at a time (8 of them are 13 GiB at GTRS sizes).
+    """
+    out = {k: _call(self.metrics[k], remat, x) for k in METRICS}
+    out[IMITATION] = _call(self.imitation, remat, x)
+    return out
 
 
 class ScorerModel(nnx.Module):
@@ -278,10 +314,7 @@ class ScorerModel(nnx.Module):
         for _ in range(c.num_layers)
       ]
     )
-    self.heads = nnx.Dict(
-      {k: MLPHead(c.d_model, c.ffn_dim, 1, rngs=rngs, dtype=dtype) for k in METRICS}
-    )
-    self.imitation_head = MLPHead(c.d_model, c.ffn_dim, 2, rngs=rngs, dtype=dtype)
+    self.heads = ScorerHeads(c.d_model, c.ffn_dim, rngs=rngs, dtype=dtype)
 
   def encode(self, images: Array, status: Array) -> SceneContext:
     """Scene tokens and status encoding.
@@ -310,7 +343,7 @@ class ScorerModel(nnx.Module):
     flat = candidates.reshape(*candidates.shape[:-2], -1).astype(jnp.float32)
     x = self.traj_fc2(jax.nn.relu(self.traj_fc1(flat)))
     shared = x.ndim == 2
-    x = self.candidate_encoder(x[None] if shared else x)
+    x = _call(self.candidate_encoder, self.config.remat, x[None] if shared else x)
     return x[0] if shared else x
 
   def score(self, context: SceneContext, candidates: Array) -> dict[str, Array]:
@@ -328,11 +361,9 @@ class ScorerModel(nnx.Module):
     x = self.embed(candidates)
     x = jnp.broadcast_to(x, (b, *x.shape[-2:]))
     for layer in self.layers:
-      x = layer(x, *layer.cross_attn.kv(context.tokens))
+      x = _call(layer, self.config.remat, x, *layer.cross_attn.kv(context.tokens))
     x = x + context.status[:, None, :]
-    out = {k: self.heads[k](x) for k in METRICS}
-    out[IMITATION] = self.imitation_head(x)
-    return out
+    return self.heads(x, remat=self.config.remat)
 
   def _check_candidates(self, candidates: Array) -> None:
     if candidates.ndim not in (3, 4) or candidates.shape[-2:] != (self.config.num_poses, 3):
