@@ -29,7 +29,10 @@ change here: `score(context, candidates)` takes any `SceneContext` of (B, N, D) 
 Self-attention over K = 16,384 candidates would need a K x K weight matrix per head and scene,
 and cross-attention to 2,048 image tokens a K x 2,048 one (12 GB per layer at batch 22 and
 K = 8,192); both run in query blocks of `attention_block`, each block recomputed in the backward
-pass, so memory grows with block x keys, not K x keys.
+pass, so memory grows with block x keys, not K x keys. With `remat` each candidate layer and
+head is recomputed in the backward pass as well: at batch 22, K = 8,192 and 2,048 image tokens
+the candidate stack's gradient compiles (XLA, CPU) to 33 GiB of temporaries, 139 GiB without
+either (backbone not counted).
 
 Shapes by name: B scenes, K candidates, T10 = 40 poses, N scene tokens, D width, H heads.
 """
@@ -82,8 +85,8 @@ class ScorerModelConfig:
     num_poses: T10, poses per candidate.
     status_dim: ego status width.
     attention_block: queries per block of the candidates' attention (0: one block).
-    remat: recompute each candidate layer and the heads in the backward pass instead of keeping
-      their (B, K, ffn_dim) activations (GTRS sizes: 41 GiB -> see `model` docstring).
+    remat: recompute each candidate layer and head in the backward pass instead of keeping
+      their (B, K, ffn_dim) activations.
     dtype: compute dtype name ("float32" or "bfloat16"); parameters are float32.
   """
 
