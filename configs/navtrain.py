@@ -100,6 +100,11 @@ def get_config() -> ml_collections.ConfigDict:
   # trained with model.use_wm=False), new ones initialised, optimizer fresh
   t.init_from = ""
   t.wandb_project = ""  # a Weights & Biases project to log to (needs `pip install wandb`)
+  # validation: the loss parts on the first val_max_tokens tokens of a split (feature cache),
+  # every val_every_epochs epochs (0: only at the end), logged as split "val"
+  t.val_split = ""
+  t.val_every_epochs = 0
+  t.val_max_tokens = 512
 
   # ---- data ----------------------------------------------------------------------------------
   data = c.data = ml_collections.ConfigDict()

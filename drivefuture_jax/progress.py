@@ -120,6 +120,10 @@ class LineProgress:
   def set_postfix(self, **values) -> None:
     self.postfix = dict(values)
 
+  def write(self, text: str) -> None:
+    """A message line between progress lines (as `tqdm.write` puts one above a live bar)."""
+    print(text, file=self.file, flush=True)
+
   def close(self) -> None:
     if self._closed:
       return

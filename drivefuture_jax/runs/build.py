@@ -158,6 +158,7 @@ def train_settings(config: ml_collections.ConfigDict) -> TrainSettings:
     checkpoint_every_epochs=int(t.checkpoint_every_epochs),
     checkpoint_keep=int(t.checkpoint_keep),
     wandb_project=t.wandb_project,
+    val_every_epochs=int(t.val_every_epochs),
   )
 
 

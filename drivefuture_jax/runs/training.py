@@ -67,6 +67,31 @@ class CacheTrainData:
     self._it.close()
 
 
+def validation_batches(cache: FeatureCache, *, max_tokens: int):
+  """`val_data` for the loop: full batches of the first `max_tokens` tokens of `cache`.
+
+  Each call is a new pass over the same batches (the eval pipeline's fixed order); a last
+  partial batch is left out, so every batch weighs the same in the mean.
+  """
+
+  def batches(sharding, global_batch: int):
+    it = pipeline.eval_iterator(cache, global_batch_size=global_batch, sharding=sharding)
+    try:
+      seen = 0
+      for batch in it:
+        if seen + global_batch > max_tokens or not bool(jax.device_get(batch["valid"]).all()):
+          break
+        seen += global_batch
+        batch = dict(batch)
+        batch.pop("token", None)
+        batch.pop("valid", None)
+        yield batch
+    finally:
+      it.close()
+
+  return batches
+
+
 def with_trajectory_stats(
   config: ml_collections.ConfigDict, cache: FeatureCache, *, progress: bool = True
 ) -> ml_collections.ConfigDict:
@@ -101,11 +126,17 @@ def train_on(
   """Trains `config` in `workdir` on any data: `make_data(sharding, global_batch) -> TrainData`.
 
   `config.model` is used as it is (its trajectory statistics included); `train` is this over
-  the feature cache, with the statistics resolved first. A new run with `train.init_from` starts
+  the feature cache, with the statistics resolved first. With `train.val_split`, the loss parts
+  on its first `train.val_max_tokens` tokens are logged every `train.val_every_epochs` epochs
+  (split "val" in metrics.jsonl and TensorBoard). A new run with `train.init_from` starts
   from that run's parameters where they match (`runs.restore.warm_start_params`), with a fresh
   optimizer; the table of copied and new arrays is printed and kept in warm_start.json.
   """
   workdir = pathlib.Path(workdir)
+  val_data = None
+  if config.train.val_split:
+    val_cache = open_feature_cache(config, config.train.val_split, progress=progress)
+    val_data = validation_batches(val_cache, max_tokens=int(config.train.val_max_tokens))
 
   def init_model():
     model = build.build_model(config)
@@ -128,6 +159,7 @@ def train_on(
     schedule=build.diffusion_schedule(config),
     loss=build.loss_config(config),
     record=build.record(config),
+    val_data=val_data,
     mesh=mesh,
     progress=progress,
     max_steps=max_steps,

@@ -47,17 +47,24 @@ class MetricLogger:
         config=dict(config) if config is not None else None,
       )
 
-  def write(self, step: int, metrics: dict) -> None:
+  def write(self, step: int, metrics: dict, *, split: str = "train") -> None:
+    """One record of scalars at `step`; `split` tells training ("train") from validation ("val").
+
+    metrics.jsonl gets `{"step", "time", "split", **metrics}`, TensorBoard `<split>/<name>`,
+    W&B the names as they are for training and `<split>/<name>` otherwise.
+    """
     if not self.enabled:
       return
     scalars = {k: float(np.asarray(v)) for k, v in metrics.items()}
-    self._jsonl.write(json.dumps({"step": int(step), "time": time.time(), **scalars}) + "\n")
+    record = {"step": int(step), "time": time.time(), "split": split, **scalars}
+    self._jsonl.write(json.dumps(record) + "\n")
     self._jsonl.flush()
     if self._tb is not None:
       for k, v in scalars.items():
-        self._tb.add_scalar(f"train/{k}", v, step)
+        self._tb.add_scalar(f"{split}/{k}", v, step)
     if self._wandb is not None:
-      self._wandb.log(scalars, step=step)
+      named = scalars if split == "train" else {f"{split}/{k}": v for k, v in scalars.items()}
+      self._wandb.log(named, step=step)
 
   def close(self) -> None:
     if not self.enabled:
@@ -69,9 +76,10 @@ class MetricLogger:
       self._wandb.finish()
 
 
-def read_metrics(workdir: str | pathlib.Path) -> list[dict]:
-  """The JSONL records of a workdir, in order."""
+def read_metrics(workdir: str | pathlib.Path, split: str = "train") -> list[dict]:
+  """The JSONL records of one split ("train" or "val") of a workdir, in order."""
   path = pathlib.Path(workdir) / "metrics.jsonl"
   if not path.exists():
     return []
-  return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+  records = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+  return [r for r in records if r.get("split", "train") == split]

@@ -15,7 +15,7 @@ import logging
 import pathlib
 import signal
 import time
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from typing import Protocol
 
 import jax
@@ -36,7 +36,7 @@ from drivefuture_jax.training.logging import MetricLogger
 from drivefuture_jax.training.loss import LossConfig
 from drivefuture_jax.training.optimizer import OptimizerSettings, make_optimizer
 from drivefuture_jax.training.state import TrainState
-from drivefuture_jax.training.steps import StepConfig, make_train_step
+from drivefuture_jax.training.steps import StepConfig, make_eval_step, make_train_step
 
 log = logging.getLogger(__name__)
 
@@ -55,6 +55,10 @@ class TrainData(Protocol):
   def get_state(self) -> dict: ...
 
   def set_state(self, state: dict) -> None: ...
+
+
+VALIDATION_METRICS = ("loss", "plan", "bev", "future")
+"""The loss parts a validation averages over its batches."""
 
 
 class NonFiniteLossError(FloatingPointError):
@@ -85,6 +89,8 @@ class TrainSettings:
     checkpoint_every_epochs: epochs between checkpoints (and one at the end).
     checkpoint_keep: checkpoints kept.
     wandb_project: a Weights & Biases project to log to as well ("" = none).
+    val_every_epochs: epochs between validations (and one at the end) when the loop is given
+      validation data; 0 validates only at the end.
   """
 
   epochs: float
@@ -99,6 +105,7 @@ class TrainSettings:
   checkpoint_every_epochs: int = 1
   checkpoint_keep: int = 3
   wandb_project: str = ""
+  val_every_epochs: int = 0
 
   def __post_init__(self):
     if not self.epochs > 0:
@@ -108,6 +115,8 @@ class TrainSettings:
         raise ValueError(f"train.{name} must be >= 1, got {getattr(self, name)}")
     if not 0.0 <= self.ema_decay < 1.0:
       raise ValueError(f"train.ema_decay must be in [0, 1), got {self.ema_decay}")
+    if self.val_every_epochs < 0:
+      raise ValueError(f"train.val_every_epochs must be >= 0, got {self.val_every_epochs}")
 
   def step_config(self, steps_per_epoch: int) -> StepConfig:
     """The train step's settings for an epoch of `steps_per_epoch` micro-steps."""
@@ -202,6 +211,7 @@ def run_training(
   schedule: DDPMSchedule,
   loss: LossConfig,
   record: Mapping,
+  val_data: Callable[[jax.sharding.Sharding, int], Iterable[dict]] | None = None,
   mesh=None,
   progress: bool = True,
   max_steps: int | None = None,
@@ -219,6 +229,9 @@ def run_training(
     loss: the objective's settings.
     record: the run's full configuration as JSON-ready data: written to config.json, and a
       workdir trained with another model or diffusion section is refused.
+    val_data: `val_data(batch_sharding, global_batch)` -> a fresh pass over validation batches
+      (the same ones every time); their loss parts, with the EMA parameters when kept, are
+      logged as split "val" every `settings.val_every_epochs` epochs and at the end.
     mesh: device mesh (default: all devices on `data`).
     progress: show a progress bar (`drivefuture_jax.progress`).
     max_steps: stop after this many micro-steps in total (for tests); default epochs x steps.
@@ -278,6 +291,32 @@ def run_training(
     out_shardings=(replicated, replicated),
   )
 
+  eval_step = None
+  if val_data is not None:
+    eval_step = jax.jit(
+      make_eval_step(
+        graphdef, schedule=schedule, loss_cfg=loss, step_cfg=t.step_config(steps_per_epoch)
+      )
+    )
+  val_key = jax.random.key(t.seed + 1)
+
+  def validate() -> dict[str, float]:
+    params = state.ema_params if state.ema_params else state.params
+    sums: dict[str, float] = {}
+    batches = 0
+    for i, batch in enumerate(val_data(mesh_lib.batch_sharding(mesh), sizes.global_batch)):
+      metrics = eval_step(params, batch, jax.random.fold_in(val_key, i), step)
+      for k in VALIDATION_METRICS:
+        if k in metrics:
+          sums[k] = sums.get(k, 0.0) + float(metrics[k])
+      batches += 1
+    if not batches:
+      raise ValueError(
+        f"the validation data gave no full batch of {sizes.global_batch}; use a larger "
+        "validation split or a smaller train.batch_size"
+      )
+    return {k: v / batches for k, v in sums.items()} | {"batches": batches}
+
   is_main = jax.process_index() == 0
   logger = MetricLogger(workdir, wandb_project=t.wandb_project, config=record, enabled=is_main)
   bar = progress_bar(
@@ -323,6 +362,17 @@ def run_training(
           logger.write(step, last)
           bar.set_postfix(loss=f"{last['loss']:.3f}", alpha=f"{last['alpha']:.2f}")
           pending.clear()
+        if eval_step is not None and (
+          step == total_steps
+          or (t.val_every_epochs and step % (steps_per_epoch * t.val_every_epochs) == 0)
+        ):
+          val = validate()
+          logger.write(step, val, split="val")
+          if progress and is_main:
+            bar.write(
+              f"validation at step {step}: "
+              + ", ".join(f"{k} {v:.4f}" for k, v in val.items() if k != "batches")
+            )
         epoch_end = step % (steps_per_epoch * t.checkpoint_every_epochs) == 0
         if epoch_end or step == total_steps:
           save(wait=step == total_steps)  # epoch saves run in the background

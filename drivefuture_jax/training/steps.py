@@ -38,6 +38,25 @@ class StepConfig:
   grad_accum: int = 1
 
 
+def epoch_and_alpha(step_cfg: StepConfig, step: jax.Array) -> tuple[jax.Array, jax.Array]:
+  """The fractional epoch of micro-step `step` and LatentAlign's alpha(e) there."""
+  epoch = jnp.asarray(step, jnp.float32) / step_cfg.steps_per_epoch
+  alpha = latent_align_alpha(
+    epoch,
+    total_epochs=step_cfg.total_epochs,
+    beta=step_cfg.latent_align_beta,
+    e0_fraction=step_cfg.latent_align_e0,
+    force_alpha_one=step_cfg.force_alpha_one,
+  )
+  return epoch, alpha
+
+
+def model_inputs(batch: dict) -> Batch:
+  """The `Batch` fields of a pipeline batch (extras such as `token` or `valid` are dropped)."""
+  fields = {f.name for f in dataclasses.fields(Batch)}
+  return Batch(**{k: v for k, v in batch.items() if k in fields})
+
+
 def make_train_step(
   graphdef: nnx.GraphDef,
   *,
@@ -55,16 +74,8 @@ def make_train_step(
 
   def train_step(state: TrainState, batch: dict) -> tuple[TrainState, dict]:
     key = jax.random.fold_in(state.rng, state.step)
-    epoch = state.step.astype(jnp.float32) / step_cfg.steps_per_epoch
-    alpha = latent_align_alpha(
-      epoch,
-      total_epochs=step_cfg.total_epochs,
-      beta=step_cfg.latent_align_beta,
-      e0_fraction=step_cfg.latent_align_e0,
-      force_alpha_one=step_cfg.force_alpha_one,
-    )
-    fields = {f.name for f in dataclasses.fields(Batch)}
-    model_batch = Batch(**{k: v for k, v in batch.items() if k in fields})
+    epoch, alpha = epoch_and_alpha(step_cfg, state.step)
+    model_batch = model_inputs(batch)
 
     def loss_fn(params):
       return drivefuture_loss(
@@ -93,3 +104,32 @@ def make_train_step(
     return new_state, metrics
 
   return train_step
+
+
+def make_eval_step(
+  graphdef: nnx.GraphDef,
+  *,
+  schedule: DDPMSchedule,
+  loss_cfg: LossConfig,
+  step_cfg: StepConfig,
+):
+  """Builds `eval_step(params, batch, key, step) -> metrics`: the loss parts without a gradient.
+
+  Validation draws its conditioning sources, timesteps and noise from `key` (fixed per
+  validation batch, so successive validations compare like with like) and uses the LatentAlign
+  alpha of training step `step`.
+  """
+
+  def eval_step(params, batch: dict, key: jax.Array, step: jax.Array) -> dict:
+    _, alpha = epoch_and_alpha(step_cfg, step)
+    _, metrics = drivefuture_loss(
+      nnx.merge(graphdef, params),
+      model_inputs(batch),
+      key,
+      alpha=alpha,
+      schedule=schedule,
+      cfg=loss_cfg,
+    )
+    return metrics
+
+  return eval_step

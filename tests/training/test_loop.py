@@ -8,11 +8,12 @@ import jax
 import numpy as np
 import pytest
 
+from drivefuture_jax.runs import build
 from drivefuture_jax.runs.configs import load_config
 from drivefuture_jax.runs.training import train_on
 from drivefuture_jax.training.checkpointing import CheckpointError
 from drivefuture_jax.training.logging import MetricLogger, read_metrics
-from drivefuture_jax.training.loop import ArrayTrainData, NonFiniteLossError
+from drivefuture_jax.training.loop import ArrayTrainData, NonFiniteLossError, run_training
 from tests.conftest import ROOT, random_batch, tiny_config
 
 
@@ -79,3 +80,51 @@ def test_wandb_project_is_a_config_field_with_a_clear_error_without_wandb(tmp_pa
   monkeypatch.setitem(sys.modules, "wandb", None)  # as if not installed
   with pytest.raises(ImportError, match="pip install wandb"):
     MetricLogger(tmp_path, wandb_project=config.train.wandb_project)
+
+
+def test_validation_every_epoch_is_logged_as_its_own_split(tmp_path):
+  """Loss parts on fixed validation batches at each epoch end (EMA params), beside training."""
+  config = _config(["train.val_every_epochs=1", "train.ema_decay=0.5"])
+  arrays = _arrays(config)
+  val = {k: v[:2] for k, v in _arrays(config, n=2).items()}
+  calls = []
+
+  def val_data(sharding, global_batch):
+    calls.append(global_batch)
+    yield jax.device_put(val, sharding)
+
+  run_training(
+    tmp_path,
+    _make_data(arrays),
+    init_model=lambda: build.build_model(config),
+    settings=build.train_settings(config),
+    schedule=build.diffusion_schedule(config),
+    loss=build.loss_config(config),
+    record=build.record(config),
+    val_data=val_data,
+    progress=False,
+  )
+  train, val_records = read_metrics(tmp_path), read_metrics(tmp_path, split="val")
+  assert len(train) == 4 and [r["step"] for r in val_records] == [2, 4]  # 2 steps per epoch
+  assert calls == [2, 2] and all(r["batches"] == 1 for r in val_records)
+  for r in val_records:
+    assert {"loss", "plan", "bev"} <= set(r) and np.isfinite(r["loss"])
+  # the same batches, sources and noise each time: the change is the parameters' alone
+  assert val_records[0]["loss"] != val_records[1]["loss"]
+
+
+def test_validation_without_a_full_batch_is_a_clear_error(tmp_path):
+  config = _config()
+  with pytest.raises(ValueError, match="no full batch"):
+    run_training(
+      tmp_path,
+      _make_data(_arrays(config)),
+      init_model=lambda: build.build_model(config),
+      settings=build.train_settings(config),
+      schedule=build.diffusion_schedule(config),
+      loss=build.loss_config(config),
+      record=build.record(config),
+      val_data=lambda sharding, global_batch: iter(()),
+      progress=False,
+      max_steps=1,
+    )
