@@ -408,7 +408,7 @@ class PDMClosedGenerator:
     segment lies before the cut whenever the rest of the path, boxed in chunks, is farther.
     """
     obs = self.obs
-    cents = obs.centroids
+    cents = obs.centroids  # (S, N)
     self._centroid_xy = shapely.get_coordinates(cents.reshape(-1)).reshape(cents.shape + (2,))
     n_obj = cents.shape[1]
     reach = np.zeros(n_obj)
@@ -418,32 +418,38 @@ class PDMClosedGenerator:
     # Margin of the bound: far above the rounding of GEOS's distances and of the forecast's
     # translated centroids (the reach is measured at sample 0).
     self._reach = reach + self.vehicle.width / 2 * np.sqrt(2.0) + _PREFIX_BOUND_MARGIN
-    self._prefixes = []
+    # Per path: the cut path and the boxes (lo, hi) of the rest's chunks, padded with empty
+    # boxes (lo inf, hi -inf: infinitely far); paths too short to cut keep only empty boxes.
+    self._cut_lines = np.array([path.linestring for path in self.paths], dtype=object)
+    boxes = []
     for i, path in enumerate(self.paths):
       s0 = self.progress[self.path_of == i, 0][0]
       cut = int(np.searchsorted(path.progress, s0 + horizon + _PREFIX_CUT, side="right"))
       if cut >= len(path.progress) - 1:
-        self._prefixes.append(None)
+        boxes.append(None)
         continue
-      xy = path.discrete[:, :2]
-      chunks = [xy[c : c + _PREFIX_CHUNK + 1] for c in range(cut, len(xy) - 1, _PREFIX_CHUNK)]
-      lo = np.array([c.min(axis=0) for c in chunks])
-      hi = np.array([c.max(axis=0) for c in chunks])
-      self._prefixes.append((shapely.linestrings(xy[: cut + 1]), lo, hi))
+      xy = path.discrete[cut:, :2]
+      starts = np.arange(0, len(xy) - 1, _PREFIX_CHUNK)
+      # Chunk c spans vertices starts[c] .. starts[c + 1] (the next chunk's first included).
+      lo = np.minimum.reduceat(xy[:-1], starts)
+      hi = np.maximum.reduceat(xy[:-1], starts)
+      ends = xy[np.minimum(starts + _PREFIX_CHUNK, len(xy) - 1)]
+      boxes.append((np.minimum(lo, ends), np.maximum(hi, ends)))
+      self._cut_lines[i] = shapely.linestrings(path.discrete[: cut + 1, :2])
+    m = max([len(b[0]) for b in boxes if b is not None], default=1)
+    self._rest_lo = np.full((len(self.paths), m, 2), np.inf)
+    self._rest_hi = np.full((len(self.paths), m, 2), -np.inf)
+    for i, b in enumerate(boxes):
+      if b is not None:
+        self._rest_lo[i, : len(b[0])], self._rest_hi[i, : len(b[1])] = b
 
   def _locate(self, k: int, owner: np.ndarray, cand: np.ndarray) -> np.ndarray:
     """Progress of the centroids of objects `cand` at sample k along paths `owner` (GEOS)."""
-    lines = self.linestrings[owner]
-    xy = self._centroid_xy[k, cand]
-    for i, prefix in enumerate(self._prefixes):
-      sel = np.flatnonzero(owner == i)
-      if prefix is None or len(sel) == 0:
-        continue
-      line, lo, hi = prefix
-      # Distance of each centroid to each box of the cut-off rest (0 inside a box).
-      gap = np.maximum(np.maximum(lo[None] - xy[sel, None], xy[sel, None] - hi[None]), 0.0)
-      far = np.hypot(gap[..., 0], gap[..., 1]).min(axis=1) > self._reach[cand[sel]]
-      lines[sel[far]] = line
+    p = self._centroid_xy[k, cand][:, None]  # (n, 1, 2)
+    # Distance of each centroid to each box of its path's cut-off rest (0 inside a box).
+    gap = np.maximum(np.maximum(self._rest_lo[owner] - p, p - self._rest_hi[owner]), 0.0)
+    far = np.hypot(gap[..., 0], gap[..., 1]).min(axis=-1) > self._reach[cand]
+    lines = np.where(far, self._cut_lines[owner], self.linestrings[owner])
     return shapely.line_locate_point(lines, self.obs.centroids[k, cand])
 
   def proposals(self) -> np.ndarray:
