@@ -1,0 +1,195 @@
+"""Shortcuts of the metric-cache build and the scorer against what they replace, bit for bit.
+
+Each shortcut computes a value GEOS, numpy or a per-item loop computed before (a polygon
+centroid, a line projection, a nearest lane pose, a closure test) or skips work that provably
+changes nothing (a shorter path, fewer candidate segments or contact pairs); random inputs,
+degenerate and far-from-origin ones included, must give identical numbers.
+"""
+
+import numpy as np
+import pytest
+import shapely
+
+from drivefuture_jax.geometry import nuplan_box_corners
+from drivefuture_jax.metrics.pdm import (
+  builder,
+  geometry,
+  pdm_closed,
+  reactive,
+  submetrics,
+  toy_scene,
+)
+from drivefuture_jax.metrics.pdm.simulation import PACIFICA
+
+
+def _polylines(rng, count):
+  """Arcs far from the origin, random walks and grid walks with repeated vertices."""
+  out = []
+  for i in range(count):
+    m = int(rng.integers(2, 300))
+    if i % 3 == 0:
+      radius = rng.uniform(10, 80)
+      h = rng.uniform(-3, 3) + np.arange(m) * rng.uniform(0.2, 2) / radius
+      line = np.stack([radius * np.sin(h), -radius * np.cos(h)], -1) + rng.uniform(-5e5, 5e5, 2)
+    elif i % 3 == 1:
+      line = np.cumsum(rng.normal(0, 1, (m, 2)), 0) * rng.uniform(0.1, 5)
+    else:
+      line = np.round(np.cumsum(rng.uniform(0, 1, (m, 2)), 0) * 2) / 2
+      line[rng.integers(0, m)] = line[rng.integers(0, m)]
+    out.append(line)
+  return out
+
+
+def test_box_centroids_equal_geos():
+  rng = np.random.default_rng(0)
+  for offset in (0.0, 1e3, 6e5, 4e6):
+    boxes = np.c_[
+      offset + rng.uniform(-100, 100, (2000, 2)),
+      rng.uniform(-7, 7, 2000),
+      rng.uniform(0.0, 20, 2000),
+      rng.uniform(0.0, 5, 2000),
+    ]
+    boxes[::17, 3] = 0.0  # degenerate boxes take GEOS's own path
+    boxes[::23, 4] = 0.0
+    boxes[::29, 3] *= -1.0
+    boxes[::5, 2] = rng.choice([0.0, np.pi / 2, np.pi, -np.pi / 2], len(boxes[::5]))
+    polygons = shapely.polygons(nuplan_box_corners(*boxes.T))
+    expect = shapely.get_coordinates(shapely.centroid(polygons))
+    got = geometry.box_centroids(boxes.reshape(40, 50, 5)).reshape(-1, 2)
+    np.testing.assert_array_equal(got, expect)
+
+
+def test_nearest_poses_equal_nearest_pose():
+  rng = np.random.default_rng(1)
+  for line in _polylines(rng, 90):
+    points = line[rng.integers(0, len(line), 12)] + rng.normal(0, 2, (12, 2))
+    points[:3] = line[rng.integers(0, len(line), 3)]
+    s, q, h, d = reactive.nearest_poses(line, points)
+    for j, point in enumerate(points):
+      es, eq, eh, ed = reactive.nearest_pose(line, point)
+      assert (es, eh, ed) == (s[j], h[j], d[j])
+      np.testing.assert_array_equal(eq, q[j])
+
+
+def test_polyline_project_equals_every_segment():
+  rng = np.random.default_rng(2)
+  for line in _polylines(rng, 60):
+    if len(line) < 20:
+      continue
+    points = line[rng.integers(0, len(line), (5, 30))]
+    points = points + rng.normal(0, rng.choice([0.2, 2.0, 20.0]), points.shape)
+    along, dist = geometry.polyline_project(line, points)
+    a, ab = line[:-1], np.diff(line, axis=0)
+    seg_len2 = np.maximum(np.sum(ab * ab, axis=-1), 1e-18)
+    cum = np.concatenate([[0.0], np.cumsum(np.sqrt(np.sum(ab * ab, axis=-1)))])
+    flat = points.reshape(-1, 2)
+    every = np.broadcast_to(np.arange(len(a)), (len(flat), len(a)))
+    e_along, e_dist = geometry._project_on_segments(flat, a, ab, cum, seg_len2, every)
+    np.testing.assert_array_equal(along.reshape(-1), e_along)
+    np.testing.assert_array_equal(dist.reshape(-1), e_dist)
+
+
+def test_ring_closure_test_equals_allclose():
+  rng = np.random.default_rng(3)
+  for _ in range(5000):
+    a = rng.choice([0.0, 1e-9, 1.0, 1e5, 1e6]) * rng.normal(size=2)
+    b = a + rng.choice([0.0, 1e-12, 1e-9, 1e-8, 1e-6, 1e-3, 1.0]) * rng.normal(size=2)
+    if rng.random() < 0.05:
+      b[0] = rng.choice([np.inf, -np.inf, np.nan])
+    assert geometry._allclose(a, b) == np.allclose(a, b)
+
+
+@pytest.mark.parametrize("red_light", [False, True])
+def test_lead_search_projections_equal_full_paths(red_light):
+  """The cut paths of PDM-Closed's lead search give GEOS's progress on the whole path."""
+  rng = np.random.default_rng(4)
+  agents = [
+    dict(
+      x=float(rng.uniform(-40, 150)),
+      y=float(rng.choice([0.0, 3.5])),
+      heading=float(rng.uniform(-0.3, 0.3)),
+      vx=float(rng.uniform(-3, 12)),
+      length=float(rng.uniform(0.5, 15)),
+      track_id=f"t{i}",
+      name="vehicle" if i % 4 else "czone_sign",
+    )
+    for i in range(25)
+  ]
+  kwargs = dict(red_light_x=(60.0, 65.0), intersection_x=(60.0, 80.0)) if red_light else {}
+  inputs = toy_scene.straight_road_inputs(agents=agents, **kwargs)
+  cache = builder.build_metric_cache(inputs)
+  boxes, vel = cache.agent_boxes[0], cache.agent_velocity[0]
+  present = np.ones(len(boxes), dtype=bool)
+  red = [(i, p.polygon) for i, p in enumerate(inputs.map_polygons) if p.kind == "lane_connector"]
+  obs = pdm_closed.closed_loop_observation(
+    cache.ego_state, boxes, vel, cache.agent_class, present, red
+  )
+  # A curved centerline, so the cut and the chunk boxes are exercised off the straight road.
+  s = np.linspace(0.0, 300.0, 301)
+  centerline = np.stack([s - 50.0, 0.002 * (s - 50.0) ** 2 * (s > 50)], -1)
+  gen = pdm_closed.PDMClosedGenerator(centerline, cache.ego_state, obs, speed_limit=10.0)
+  pairs = 0
+  for k in range(obs.polygons.shape[0]):
+    # The lead search's candidates: objects meeting a path's corridor at the sample.
+    owner, cand = obs.trees[k].query(gen.corridors, predicate="intersects")
+    pairs += len(cand)
+    got = gen._locate(k, owner, cand)
+    expect = shapely.line_locate_point(gen.linestrings[owner], obs.centroids[k, cand])
+    np.testing.assert_array_equal(got, expect)
+  assert pairs > 50
+  assert any(line is not full for line, full in zip(gen._cut_lines, gen.linestrings, strict=True))
+
+
+def _dense_contacts(ego, agents, origin, vehicle=PACIFICA):
+  """The collision prefilter without the (step, agent) pruning: every triple in float32."""
+  _, p, n = ego.shape
+  a = agents.shape[-1]
+  ex = (ego[0].T - origin[0]).astype(np.float32)[:, None, :]
+  ey = (ego[1].T - origin[1]).astype(np.float32)[:, None, :]
+  qx = (agents[0] - origin[0]).astype(np.float32)[:, :, None]
+  qy = (agents[1] - origin[1]).astype(np.float32)[:, :, None]
+  reach = (agents[2] + (0.5 * np.hypot(vehicle.length, vehicle.width) + 1e-2)) ** 2
+  d2 = (ex - qx) ** 2 + (ey - qy) ** 2
+  flat = np.flatnonzero(d2 <= reach.astype(np.float32)[:, :, None])
+  fa, ip = np.divmod(flat, p)
+  it = fa // a
+  ia = fa - it * a
+  e = ego[:, ip, it]
+  q = agents[:, it, ia]
+  hit = geometry.oriented_boxes_intersect(
+    q[0] - e[0], q[1] - e[1], e[2], e[3], vehicle.length / 2, vehicle.width / 2, *q[3:]
+  )
+  return ip[hit], it[hit], ia[hit]
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_box_contacts_equal_dense_prefilter(seed):
+  rng = np.random.default_rng(seed)
+  p, s, a = 37, 23, 19
+  origin = rng.uniform(-1e5, 1e5, 2)
+  heading = rng.uniform(-np.pi, np.pi, (p, s))
+  ego = np.stack(
+    [
+      origin[0] + rng.uniform(-30, 30, (p, s)),
+      origin[1] + rng.uniform(-10, 10, (p, s)),
+      np.cos(heading),
+      np.sin(heading),
+    ]
+  )
+  ego[0, rng.random((p, s)) < 0.2] = np.nan  # steps not to test
+  ego[0, :, 3] = np.nan  # a step without any centre
+  boxes = np.concatenate(
+    [
+      origin + rng.uniform(-40, 40, (s, a, 2)),
+      rng.uniform(-np.pi, np.pi, (s, a, 1)),
+      rng.uniform(0.5, 12, (s, a, 2)),
+    ],
+    -1,
+  )
+  valid = rng.random((s, a)) < 0.8
+  agents = submetrics._agent_pack(boxes, valid)
+  got = submetrics._box_contacts(ego, agents, origin)
+  expect = _dense_contacts(ego, agents, origin)
+  assert len(expect[0]) > 0
+  for g, e in zip(got, expect, strict=True):
+    np.testing.assert_array_equal(g, e)
