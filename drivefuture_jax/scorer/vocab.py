@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from drivefuture_jax.data.cache import FeatureCache
 from drivefuture_jax.data.navsim import NavsimDataError, NavsimPaths
 from drivefuture_jax.data.splits import Split, resolve_split
 from drivefuture_jax.progress import progress_bar
@@ -435,8 +436,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.error(f"--size must be at least 1, got {args.size}")
   try:
     if args.cache_dir:
-      from drivefuture_jax.data.cache import FeatureCache
-
       cache = FeatureCache(args.cache_dir, split=Path(args.split).stem)
       trajectories = trajectories_from_cache(cache, progress=True)[: args.max_scenes]
       split_name = cache.split

@@ -54,7 +54,7 @@ def cache_file(root: Path, log_name: str, token: str) -> Path:
 
 
 @dataclasses.dataclass
-class CacheReport:
+class MetricCacheReport:
   """Outcome of `build_metric_caches`.
 
   Attributes:
@@ -150,7 +150,7 @@ def build_metric_caches(
   workers: int = 1,
   force: bool = False,
   progress: bool = True,
-) -> CacheReport:
+) -> MetricCacheReport:
   """Builds the metric caches of a split's tokens, skipping those already on disk.
 
   Args:
@@ -175,7 +175,7 @@ def build_metric_caches(
     for log, toks in loader.tokens_per_log().items():
       for t in toks:
         synthetic_logs[t] = log
-  report = CacheReport(root)
+  report = MetricCacheReport(root)
   todo = []
   for token, (task, log) in tasks.items():
     path = cache_file(root, log if log is not None else synthetic_logs[token], token)
