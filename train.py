@@ -4,11 +4,17 @@ Any config value can be overridden: `--config.train.batch_size=32`; a named vari
 `--config configs/demo.py:tiny`. Configs are locked: an override of a field that does not exist
 is an error. An existing workdir resumes from its latest checkpoint; SIGTERM/SIGINT save a
 checkpoint before stopping.
+
+A config with a `scorer` section (configs/scorer_demo.py, configs/scorer_navtrain.py) trains the
+GTRS-Dense trajectory scorer instead (`drivefuture_jax.runs.scorer_training`): vocabularies,
+targets, then the scorer; a finished scorer workdir is not trained again, an interrupted one
+resumes from its last epoch's checkpoint.
 """
 
 from absl import app, flags, logging
 from ml_collections import config_flags
 
+from drivefuture_jax.runs.scorer_training import is_scorer_config, train_scorer_run
 from drivefuture_jax.runs.training import train
 from drivefuture_jax.training.compile_cache import enable_compilation_cache
 
@@ -24,6 +30,11 @@ def main(argv):
   del argv
   logging.set_verbosity(logging.WARNING)  # orbax reports every save at INFO
   enable_compilation_cache()
+  if is_scorer_config(_CONFIG.value):
+    result = train_scorer_run(_CONFIG.value, _WORKDIR.value, max_steps=_MAX_STEPS.value)
+    how = "trained" if result.trained else "already trained"
+    print(f"scorer {how} to step {result.step}; checkpoints in {result.workdir / 'checkpoints'}")
+    return
   result = train(_CONFIG.value, _WORKDIR.value, max_steps=_MAX_STEPS.value)
   how = "stopped by signal" if result.stopped_by_signal else "finished"
   print(f"training {how} at step {result.step}; checkpoints in {result.workdir / 'checkpoints'}")

@@ -216,10 +216,13 @@ class ScorerData:
       "targets": {k: np.stack([s[k] for s in shards]).astype(np.float32) for k in METRICS},
     }
 
-  def batches(self, batch_size: int, *, seed: int, epoch: int) -> Iterator[dict]:
-    """The epoch's full batches in an order fixed by (seed, epoch); the remainder is dropped."""
+  def batches(self, batch_size: int, *, seed: int, epoch: int, skip: int = 0) -> Iterator[dict]:
+    """The epoch's full batches in an order fixed by (seed, epoch); the remainder is dropped.
+
+    `skip` leaves out the epoch's first batches without reading them (resuming mid-epoch).
+    """
     order = np.random.default_rng([seed, epoch]).permutation(len(self.tokens))
-    for start in range(0, len(order) - batch_size + 1, batch_size):
+    for start in range(skip * batch_size, len(order) - batch_size + 1, batch_size):
       yield self.batch([self.tokens[i] for i in order[start : start + batch_size]])
 
 
@@ -237,20 +240,29 @@ def train_scorer(
   max_steps: int | None = None,
   state: TrainState | None = None,
   progress: bool = False,
+  on_log: Callable[[TrainState, dict], None] | None = None,
+  on_epoch: Callable[[TrainState, int], None] | None = None,
 ) -> tuple[TrainState, list[dict]]:
-  """Trains the scorer for `config.epochs` epochs (or `max_steps` steps).
+  """Trains the scorer for `config.epochs` epochs (or `max_steps` steps in total).
+
+  A run resumed from a `state` of step s continues with the batch that step s + 1 of an
+  uninterrupted run would take (the batch order is fixed by (seed, epoch), the dropout by the
+  step), so the result does not depend on where it was interrupted.
 
   Args:
     model: a `scorer.model.ScorerModel` (its parameters are the starting point).
     data: the training scenes.
     vocabulary: (V, 40, 3) the vocabulary the targets were built for.
     config: training settings.
-    max_steps: stop after this many steps.
+    max_steps: stop after this many steps in total (counting a resumed state's).
     state: resume from this state instead of the model's parameters.
     progress: progress bar over steps.
+    on_log: called with (state, history row) every `log_every` steps and at the end.
+    on_epoch: called with (state, epoch) after each full epoch (a checkpoint, say).
 
   Returns:
-    (final state, history: one dict of float metrics, with `step`, every `log_every` steps).
+    (final state, history of this call: one dict of float metrics, with `step`, every
+    `log_every` steps and at the last step).
   """
   if len(data) < config.batch_size:
     raise ValueError(
@@ -267,11 +279,16 @@ def train_scorer(
   total = (
     per_epoch * config.epochs if max_steps is None else min(max_steps, per_epoch * config.epochs)
   )
+  done = int(state.step)
   history: list[dict] = []
-  bar = progress_bar(total=total, desc="scorer training", unit="step", disable=not progress)
-  done = 0
-  for epoch in range(config.epochs):
-    for batch in data.batches(config.batch_size, seed=config.seed, epoch=epoch):
+  bar = progress_bar(
+    total=total, desc="scorer training", unit="step", disable=not progress, initial=min(done, total)
+  )
+  for epoch in range(done // per_epoch, config.epochs):
+    if done >= total:
+      break
+    skip = done - epoch * per_epoch
+    for batch in data.batches(config.batch_size, seed=config.seed, epoch=epoch, skip=skip):
       if done >= total:
         break
       state, metrics = step_fn(state, to_device(batch), vocab)
@@ -279,8 +296,12 @@ def train_scorer(
       bar.update(1)
       if done % config.log_every == 0 or done == total:
         row = {k: float(v) for k, v in metrics.items()}
-        row["step"] = int(state.step)
+        row["step"] = done
         history.append(row)
         bar.set_postfix(loss=f"{row['loss']:.4f}")
+        if on_log is not None:
+          on_log(state, row)
+    if on_epoch is not None and done == (epoch + 1) * per_epoch:
+      on_epoch(state, epoch)
   bar.close()
   return state, history
