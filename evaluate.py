@@ -3,6 +3,8 @@
   python evaluate.py --split navtest --workdir runs/navtrain [--metric pdms] [--config.a.b=value]
   python evaluate.py --split navtest --checkpoint runs/navtrain/checkpoints/12000
   python evaluate.py --split synthetic_test --baseline constant_velocity --config configs/demo.py
+  python evaluate.py --split synthetic_test --workdir RUN --scorer SCORER_RUN
+      [--scorer-candidates proposals|proposals+vocab]
   python evaluate.py --split SPLIT --predictions FILE --metric {pdms,epdms} --output DIR
 
 SPLIT is a split name, or a path to a split YAML: ours (drivefuture_jax/splits/), one flat file with
@@ -11,6 +13,10 @@ Split tokens without a prediction and predictions for other tokens are reported 
 Model and baseline runs write scores.csv, summary.json, proposals.npz, submission.pkl and plots/
 into --output (default <workdir>/eval/<split>_<metric>, or
 $NAVSIM_EXP_ROOT/evaluations/<baseline>/<split>_<metric>).
+`--scorer SCORER_RUN` (a `train.py --config configs/scorer_demo.py` run) picks each scene's
+trajectory with the learned GTRS-Dense scorer instead of the medoid; proposals.npz then keeps
+every proposal's selection score, and the default --output is
+<workdir>/eval/<split>_<metric>_scorer_<scorer folder name>_<candidates>.
 `--config FILE[:variant]` and `--config.a.b=value` overrides work as in train.py (a trained run's
 own config.json is the default). Reads OPENSCENE_DATA_ROOT, NUPLAN_MAPS_ROOT and NAVSIM_EXP_ROOT.
 """
@@ -39,6 +45,8 @@ from drivefuture_jax.runs.configs import (
 )
 from drivefuture_jax.runs.evaluation import BASELINES, evaluate_planner
 from drivefuture_jax.runs.restore import resolve_checkpoint
+from drivefuture_jax.runs.scorer_training import default_candidates
+from drivefuture_jax.scorer.select import CANDIDATES
 from drivefuture_jax.training.checkpointing import CheckpointError
 from drivefuture_jax.training.compile_cache import enable_compilation_cache
 
@@ -90,6 +98,15 @@ def build_parser() -> argparse.ArgumentParser:
   )
   model.add_argument("--batch-size", type=int, default=8, help="scenes per sampler call")
   model.add_argument("--num-plots", type=int, default=4, help="BEV plots to write")
+  model.add_argument(
+    "--scorer", type=Path, help="scorer run: select with the learned scorer, not the medoid"
+  )
+  model.add_argument(
+    "--scorer-candidates",
+    choices=CANDIDATES,
+    default=None,
+    help="what the scorer picks among (default: the scorer run's scorer.candidates)",
+  )
   return parser
 
 
@@ -133,6 +150,9 @@ def _run_planner(args, overrides) -> dict:
     if args.baseline:
       output = NavsimPaths.from_env().require_exp() / "evaluations" / args.baseline / name
     else:
+      if args.scorer is not None:
+        candidates = args.scorer_candidates or default_candidates(args.scorer)
+        name += f"_scorer_{args.scorer.resolve().name}_{candidates.replace('+', '_')}"
       output = resolve_checkpoint(args.workdir, args.checkpoint)[0] / "eval" / name
   return evaluate_planner(
     config,
@@ -148,6 +168,8 @@ def _run_planner(args, overrides) -> dict:
     human_filter=args.human_filter,
     traffic=_traffic(args),
     progress=not args.no_progress,
+    scorer=args.scorer,
+    scorer_candidates=args.scorer_candidates,
   )
 
 
@@ -167,6 +189,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.error("give exactly one of --predictions, --workdir/--checkpoint, --baseline")
   if args.predictions is not None and args.output is None:
     parser.error("--predictions needs --output DIR")
+  if (args.scorer or args.scorer_candidates) and not (args.workdir or args.checkpoint):
+    parser.error(
+      "--scorer selects among a trained planner's proposals: give --workdir/--checkpoint"
+    )
+  if args.scorer_candidates and not args.scorer:
+    parser.error("--scorer-candidates needs --scorer SCORER_RUN")
   # Planners and the reactive traffic of two-stage scoring are jitted: reuse their programs.
   enable_compilation_cache()
   try:
@@ -179,6 +207,9 @@ def main(argv: list[str] | None = None) -> int:
   if "planner" in summary:
     shown["planner"] = summary["planner"]
     shown["output"] = str(pathlib.Path(summary["outputs"]["scores"]).parent)
+  if "scorer" in summary:
+    shown["scorer"] = summary["scorer"]["run"]
+    shown["scorer_candidates"] = summary["scorer"]["candidates"]
   print(json.dumps(shown, indent=2))
   # Repeated under the summary: the warnings printed at the start may have scrolled away.
   for line in coverage_warnings(summary, args.predictions):

@@ -1,11 +1,14 @@
 """Evaluation of a trained DriveFuture (or a baseline) on a NAVSIM split.
 
 Pipeline: feature cache of the split's tokens -> PFG sampler over padded batches of scenes
-(100 proposals each) -> one trajectory per token (medoid, design choice 7) -> PDM score
+(100 proposals each) -> one trajectory per token (medoid, design choice 7, or the trained
+GTRS-Dense scorer's argmax with `scorer=RUN`, `scorer.select.score_proposals`) -> PDM score
 (PDMS / EPDMS, two-stage aggregation for two-stage splits) -> outputs in one folder:
 
   scores.csv, summary.json    per-token sub-scores and the aggregate (metrics.pdm.split_scoring)
-  proposals.npz               tokens (N,), proposals (N, P, 8, 3), selected (N, 8, 3)
+  proposals.npz               tokens (N,), proposals (N, P, 8, 3), selected (N, 8, 3); with a
+                              scorer also proposal_scores (N, P), the selection score of every
+                              proposal, and selected_proposal (N,) (-1: a vocabulary entry won)
   submission.pkl              the leaderboard file (v1 format, or v2 two-stage format)
   plots/<token>.png           BEV plots of a few scenes: map raster, agents, proposals coloured
                               by their PDM score, the selected and the human trajectory
@@ -26,6 +29,7 @@ from collections.abc import Mapping
 import jax
 import jax.numpy as jnp
 import numpy as np
+from flax import nnx
 
 from drivefuture_jax import viz
 from drivefuture_jax.data import pipeline
@@ -40,6 +44,12 @@ from drivefuture_jax.progress import progress_bar
 from drivefuture_jax.runs import build
 from drivefuture_jax.runs.cache import open_feature_cache
 from drivefuture_jax.runs.restore import LoadedModel, load_trained_model
+from drivefuture_jax.runs.scorer_training import (
+  LoadedScorer,
+  check_scorer_inputs,
+  load_trained_scorer,
+)
+from drivefuture_jax.scorer.select import check_candidates, score_proposals
 from drivefuture_jax.training import mesh as mesh_lib
 
 BASELINES = ("constant_velocity", "kinematic", "human")
@@ -95,7 +105,8 @@ def plan_split(
   plan_batch,
   progress: bool = True,
 ) -> dict[str, np.ndarray]:
-  """Runs `plan_batch(batch) -> (proposals (B, P, T, 3), selected (B, T, 3))` over the cache.
+  """Runs `plan_batch(batch) -> (proposals (B, P, T, 3), selected (B, T, 3)[, extras])` over the
+  cache; `extras` is a dict of more per-scene arrays (B, ...) to keep (the scorer's scores).
 
   Batches already in `output/proposals_parts/` are not planned again. Writes
   `output/proposals.npz` and returns it as a dict.
@@ -114,35 +125,69 @@ def plan_split(
       if part.exists():
         continue
       valid = np.asarray(batch["valid"])
-      proposals, selected = plan_batch(batch)
+      proposals, selected, *extras = plan_batch(batch)
+      extras = {k: np.asarray(v)[valid] for k, v in (extras[0] if extras else {}).items()}
       _save_part(
         part,
         tokens=np.asarray(batch["token"])[valid],
         proposals=np.asarray(proposals, np.float32)[valid],
         selected=np.asarray(selected, np.float32)[valid],
+        **extras,
       )
   finally:
     it.close()
   loaded = [np.load(p) for p in sorted(parts.glob("part_*.npz"))]
-  result = {k: np.concatenate([d[k] for d in loaded]) for k in ("tokens", "proposals", "selected")}
+  result = {k: np.concatenate([d[k] for d in loaded]) for k in loaded[0].files}
   _save_part(output / "proposals.npz", **result)
   return result
 
 
-def model_planner(loaded: LoadedModel, config):
-  """`plan_batch` for a trained model: the PFG sampler on a batch of features."""
+def model_planner(
+  loaded: LoadedModel, config, scorer: LoadedScorer | None = None, candidates: str = "proposals"
+):
+  """`plan_batch` for a trained model: the PFG sampler on a batch of features.
+
+  Without a scorer the sampler's medoid is selected; with one, `scorer.select.score_proposals`
+  (jitted, with the scorer run's inference vocabulary and selection weights) picks among the
+  proposals ("proposals") or the proposals and the vocabulary ("proposals+vocab"), and every
+  proposal's selection score is kept.
+  """
   sample = make_sample_fn(
     loaded.graphdef,
     schedule=build.diffusion_schedule(loaded.config),
     config=build.sampler_config(config),
   )
+  pick = None if scorer is None else scorer_selection(scorer, candidates)
 
   def plan_batch(batch):
     keys = token_keys(np.asarray(batch["token"]), config.seed)
     out = sample(loaded.params, batch["images"], batch["status"], batch["ego_motion"], keys)
-    return out.proposals, out.selected
+    if pick is None:
+      return out.proposals, out.selected
+    scored = pick(batch["images"], batch["status"], out.proposals)
+    extras = {
+      "proposal_scores": scored.proposal_scores,
+      "selected_proposal": scored.proposal_index,
+    }
+    return out.proposals, scored.trajectory, extras
 
   return plan_batch
+
+
+def scorer_selection(scorer: LoadedScorer, candidates: str):
+  """`pick(images, status, proposals) -> ProposalScores`: the scorer's jitted choice."""
+  check_candidates(candidates)
+  vocabulary = None if scorer.vocabulary is None else jnp.asarray(scorer.vocabulary.poses)
+  weights = scorer.settings.selection
+
+  @jax.jit
+  def run(params, images, status, proposals, vocabulary):
+    model = nnx.merge(scorer.graphdef, params)
+    return score_proposals(
+      model, images, status, proposals, vocabulary, candidates=candidates, weights=weights
+    )
+
+  return lambda images, status, proposals: run(scorer.params, images, status, proposals, vocabulary)
 
 
 def baseline_planner(name: str):
@@ -174,6 +219,8 @@ def evaluate_planner(
   traffic: str | None = None,
   progress: bool = True,
   team: Mapping[str, str] | None = None,
+  scorer: str | os.PathLike | None = None,
+  scorer_candidates: str | None = None,
 ) -> dict:
   """`evaluate.py` with a model or a baseline: plan every token of `split`, score, write outputs.
 
@@ -191,30 +238,58 @@ def evaluate_planner(
     traffic: "log_replay" or "reactive_idm"; None: NAVSIM's choice for the split.
     progress: progress bars.
     team: submission metadata (team_name, authors, email, institution, country).
+    scorer: a scorer run (`train.py --config configs/scorer_demo.py`) that selects among the
+      proposals instead of the medoid (`model_planner`); model planners only.
+    scorer_candidates: "proposals" or "proposals+vocab"; default the scorer run's
+      `scorer.candidates`.
 
   Returns:
     The summary (also in summary.json), with "planner" and "outputs" added.
   """
   output = pathlib.Path(output)
   output.mkdir(parents=True, exist_ok=True)
+  selection, scorer_run, candidates = None, None, None
   if baseline is not None:
     if baseline not in BASELINES:
       raise ValueError(f"unknown baseline {baseline!r}; choose from {BASELINES}")
+    if scorer is not None:
+      raise ValueError("a scorer selects among a model's proposals: pass --workdir, not --baseline")
     plan_batch, planner = baseline_planner(baseline), f"baseline:{baseline}"
   else:
     loaded = load_trained_model(workdir, checkpoint, config)
-    plan_batch = model_planner(loaded, config)
+    if scorer is not None:
+      scorer_run = load_trained_scorer(scorer)
+      check_scorer_inputs(scorer_run, config)
+      candidates = scorer_candidates or scorer_run.settings.candidates
+      check_candidates(candidates)
+      selection = {"run": scorer_run.identity, "candidates": candidates}
+      summary_scorer = {
+        **selection,
+        "workdir": str(scorer_run.workdir.resolve()),
+        "step": scorer_run.step,
+      }
+      vocab = scorer_run.vocabulary
+      if progress:
+        print(
+          f"selection: scorer {selection['run']} over {candidates} "
+          f"({0 if vocab is None else vocab.size} inference vocabulary entries scored along)",
+          flush=True,
+        )
+    elif scorer_candidates is not None:
+      raise ValueError("scorer_candidates needs a scorer run (--scorer)")
+    plan_batch = model_planner(loaded, config, scorer_run, candidates or "proposals")
     planner = f"{loaded.workdir.resolve()} step {loaded.step}"
   cache = open_feature_cache(config, split, progress=progress)
-  check_output_identity(
-    output,
-    {
-      "planner": planner,
-      "split": str(split),
-      "sampler": config.sampler.to_dict() if baseline is None else None,
-      "seed": int(config.seed),
-    },
-  )
+  identity = {
+    "planner": planner,
+    "split": str(split),
+    "sampler": config.sampler.to_dict() if baseline is None else None,
+    "seed": int(config.seed),
+  }
+  if selection is not None:
+    # Only with a scorer: folders of medoid evaluations keep the identity they were written with.
+    identity["scorer"] = selection
+  check_output_identity(output, identity)
   planned = plan_split(
     cache, batch_size=batch_size, output=output, plan_batch=plan_batch, progress=progress
   )
@@ -230,6 +305,8 @@ def evaluate_planner(
     progress=progress,
   )
   summary["planner"] = planner
+  if selection is not None:
+    summary["scorer"] = summary_scorer
   summary["feature_cache_skipped"] = dict(cache.skipped)
   write_submission_file(output / "submission.pkl", split, predictions, team=team)
   plots = write_plots(

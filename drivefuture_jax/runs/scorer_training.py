@@ -377,15 +377,8 @@ def load_trained_scorer(workdir: str | os.PathLike) -> LoadedScorer:
       checkpoint that fits its config.
   """
   path = pathlib.Path(workdir)
+  config = scorer_run_config(path)
   train = f"python train.py --config configs/scorer_demo.py --workdir {path}"
-  if not path.is_dir():
-    raise CheckpointError(f"scorer run {path} does not exist; train one: {train}")
-  config = load_run_config(path)
-  if not is_scorer_config(config):
-    raise CheckpointError(
-      f"{path} is not a scorer run (its config.json has no scorer section; a planner run?): "
-      f"pass the workdir of a scorer training, e.g. {train}"
-    )
   settings = scorer_settings(config)
   graphdef, abstract = _abstract_state(settings.model, settings)
   checkpointer = Checkpointer(path)
@@ -399,6 +392,30 @@ def load_trained_scorer(workdir: str | os.PathLike) -> LoadedScorer:
   vocab_path = path / INFERENCE_VOCAB_FILE
   vocabulary = load_vocabulary(vocab_path) if vocab_path.is_file() else None
   return LoadedScorer(graphdef, state.params, config, settings, vocabulary, path, int(step))
+
+
+def scorer_run_config(workdir: str | os.PathLike) -> ml_collections.ConfigDict:
+  """The config.json of a scorer run.
+
+  Raises:
+    CheckpointError: `workdir` does not exist, or is not a scorer run (a planner run, say).
+  """
+  path = pathlib.Path(workdir)
+  train = f"python train.py --config configs/scorer_demo.py --workdir {path}"
+  if not path.is_dir():
+    raise CheckpointError(f"scorer run {path} does not exist; train one: {train}")
+  config = load_run_config(path)
+  if not is_scorer_config(config):
+    raise CheckpointError(
+      f"{path} is not a scorer run (its config.json has no scorer section; a planner run?): "
+      f"pass the workdir of a scorer training, e.g. {train}"
+    )
+  return config
+
+
+def default_candidates(workdir: str | os.PathLike) -> str:
+  """The `scorer.candidates` a scorer run was trained with (evaluation's default)."""
+  return scorer_settings(scorer_run_config(workdir)).candidates
 
 
 def check_scorer_inputs(scorer: LoadedScorer, config: ml_collections.ConfigDict) -> None:
