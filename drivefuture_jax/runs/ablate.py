@@ -1,0 +1,386 @@
+"""The ablation harness: the paper's switches as named rows, trained and evaluated per seed.
+
+  python -m drivefuture_jax.runs.ablate --config configs/demo.py --rows demo --seeds 3 \\
+      --splits synthetic_test,synthetic_hard_two_stage --out runs/ablate [--config.a.b=value ...]
+
+A row is a set of config overrides (`ROWS`); `--rows` takes names or presets (`PRESETS`: the
+paper's Table 4 and Table 5, and `demo`). Rows whose training overrides are equal share one
+training run per seed (`no_pfg` only changes the sampler: it samples from `full`'s checkpoints).
+Everything lands under OUT:
+
+  train/<training key>/seed<s>/     train.py's workdir (checkpoints, config.json, metrics.jsonl)
+  eval/<row>/seed<s>/<split>/       evaluate.py's outputs (scores.csv, summary.json, ...)
+  table.md, table.csv, epdms.png    the table and its plot
+
+A killed sweep continues where it stopped: training resumes from its checkpoints, evaluation
+from its sampled batches and score rows, and finished cells are skipped. The same command runs
+on a GPU or across hosts (training uses every device; see README).
+
+The table gives, per row and split, EPDMS and every sub-metric as the mean over seeds of the
+token means, a 95 % bootstrap interval over seeds and tokens (`metrics.intervals`), and the
+paired difference to the reference row (`full` when present). Two-stage splits report NAVSIM's
+two-stage aggregate per seed, with an interval over seeds only (the aggregate is not a token
+mean).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import hashlib
+import json
+import pathlib
+import sys
+from collections.abc import Sequence
+
+import ml_collections
+import numpy as np
+from matplotlib.figure import Figure
+
+from drivefuture_jax.data.navsim import NavsimDataError
+from drivefuture_jax.data.splits import resolve_split
+from drivefuture_jax.metrics.intervals import Interval, bootstrap_interval, paired_difference
+from drivefuture_jax.metrics.pdm.split_scoring import COLUMNS, METRICS
+from drivefuture_jax.runs.configs import apply_override, load_config, split_overrides
+from drivefuture_jax.runs.evaluation import evaluate_planner
+from drivefuture_jax.runs.training import train
+from drivefuture_jax.training.compile_cache import enable_compilation_cache
+
+
+@dataclasses.dataclass(frozen=True)
+class Row:
+  """One row of an ablation table.
+
+  Attributes:
+    train: overrides that change what is trained (`a.b=value`).
+    sample: overrides of evaluation only (the sampler).
+    about: what the row tests, in the paper's words.
+  """
+
+  train: tuple[str, ...] = ()
+  sample: tuple[str, ...] = ()
+  about: str = ""
+
+
+ROWS = {
+  "full": Row(about="DriveFuture as the paper trains and samples it"),
+  "no_wm": Row(("model.use_wm=False",), about="no latent dynamics predictor: a plain DiT planner"),
+  "no_future_frames": Row(
+    ("model.use_interact=False",), about="Table 4 row 1: no future frame in training (FF off)"
+  ),
+  "mse": Row(
+    ("train.future_supervision='mse'", "model.use_interact=False"),
+    about="Table 4 row 2: MSE supervision of the future latent instead of the implicit one",
+  ),
+  "no_heuristic": Row(
+    ("train.p_gt=0.0", "train.p_kin=0.0", "train.p_null=1.0"),
+    ("sampler.use_kinematic_extrap=False",),
+    about="Table 4 row 3: no kinematic guidance, no GT-guided training",
+  ),
+  "no_pfg": Row(sample=("sampler.use_dspcfg=False",), about="PFG off: one conditional branch"),
+  "no_kin": Row(sample=("sampler.use_kinematic_extrap=False",), about="no kinematic branch"),
+  "no_tweedie": Row(sample=("sampler.w_tw_max=0.0",), about="no Tweedie branch"),
+  "alpha_one": Row(("train.force_alpha_one=True",), about="LatentAlign off: alpha = 1 throughout"),
+  "q4": Row(("model.wm_queries=4",), about="Table 5: q_s = 4 future queries"),
+  "q64": Row(("model.wm_queries=64",), about="Table 5: q_s = 64 future queries"),
+  "tf2": Row(("model.future_frame_offset=2",), about="Table 5: t_f = 1.0 s"),
+  "tf4": Row(("model.future_frame_offset=4",), about="Table 5: t_f = 2.0 s"),
+  "e0_070": Row(("train.latent_align_e0=0.70",), about="Table 5: e_0 = 0.70 E"),
+  "e0_095": Row(("train.latent_align_e0=0.95",), about="Table 5: e_0 = 0.95 E"),
+}
+"""The paper's switches as rows (Tables 4 and 5; `full` is the reference)."""
+
+PRESETS = {
+  "table4": ("no_future_frames", "mse", "no_heuristic", "full"),
+  "table5": ("q4", "full", "q64", "tf2", "tf4", "e0_070", "e0_095"),
+  "demo": ("full", "no_wm", "no_pfg"),
+}
+REFERENCE = "full"
+
+
+def resolve_rows(spec: str) -> list[str]:
+  """Row names from `--rows`: comma-separated names and presets, in order, without repeats."""
+  names: list[str] = []
+  for item in (s.strip() for s in spec.split(",") if s.strip()):
+    expanded = PRESETS.get(item, (item,))
+    for name in expanded:
+      if name not in ROWS:
+        raise ValueError(
+          f"unknown ablation row {name!r}; rows: {', '.join(ROWS)}; presets: {', '.join(PRESETS)}"
+        )
+      if name not in names:
+        names.append(name)
+  if not names:
+    raise ValueError("--rows names no row")
+  return names
+
+
+def training_key(row: Row) -> str:
+  """The folder name of a row's training: equal training overrides, one training."""
+  if not row.train:
+    return "base"
+  text = "\n".join(sorted(row.train))
+  slug = "_".join(o.split("=")[0].split(".")[-1] for o in sorted(row.train))[:40]
+  return f"{slug}_{hashlib.sha1(text.encode()).hexdigest()[:8]}"
+
+
+def _with(config: ml_collections.ConfigDict, overrides: Sequence[str], seed: int):
+  config = config.copy_and_resolve_references()
+  for item in overrides:
+    key, _, raw = item.partition("=")
+    apply_override(config, key, raw)
+  config.seed = seed
+  return config
+
+
+@dataclasses.dataclass(frozen=True)
+class Sweep:
+  """What to run: the base config (with the command line's overrides), rows, seeds, splits."""
+
+  config: ml_collections.ConfigDict
+  rows: tuple[str, ...]
+  seeds: tuple[int, ...]
+  splits: tuple[str, ...]
+  out: pathlib.Path
+  metric: str = "epdms"
+  workers: int = 1
+
+  def train_dir(self, row: str, seed: int) -> pathlib.Path:
+    return self.out / "train" / training_key(ROWS[row]) / f"seed{seed}"
+
+  def eval_dir(self, row: str, seed: int, split: str) -> pathlib.Path:
+    return self.out / "eval" / row / f"seed{seed}" / pathlib.Path(split).stem
+
+
+def run_sweep(sweep: Sweep, *, progress: bool = True) -> pathlib.Path:
+  """Trains and evaluates every (seed, row, split) not done yet, then writes the table.
+
+  Seeds run in the outer loop, so a partial sweep already has every row for the first seeds.
+
+  Returns:
+    The path of table.md.
+  """
+  enable_compilation_cache()
+  for seed in sweep.seeds:
+    for name in sweep.rows:
+      row = ROWS[name]
+      workdir = sweep.train_dir(name, seed)
+      if not (workdir / "done.json").exists():
+        if progress:
+          print(f"[ablate] training {name} (seed {seed}) in {workdir}", flush=True)
+        result = train(_with(sweep.config, row.train, seed), workdir, progress=progress)
+        if result.stopped_by_signal:
+          raise SystemExit(f"training of {name} seed {seed} stopped by a signal; rerun to resume")
+        (workdir / "done.json").write_text(json.dumps({"step": result.step}) + "\n")
+      for split in sweep.splits:
+        out = sweep.eval_dir(name, seed, split)
+        if (out / "summary.json").exists():
+          continue
+        if progress:
+          print(f"[ablate] evaluating {name} (seed {seed}) on {split}", flush=True)
+        evaluate_planner(
+          _with(sweep.config, (*row.train, *row.sample), seed),
+          split,
+          out,
+          workdir=workdir,
+          metric=sweep.metric,
+          num_plots=0,
+          workers=sweep.workers,
+          progress=progress,
+        )
+  return write_table(sweep)
+
+
+# ---------------------------------------------------------------------------------------------
+# The table
+
+
+def _read_scores(path: pathlib.Path, columns: Sequence[str]) -> dict[str, dict[str, float]]:
+  with open(path, newline="") as f:
+    rows = list(csv.DictReader(f))
+  return {
+    r["token"]: {c: float(r[c]) if r.get(c) not in (None, "") else np.nan for c in columns}
+    for r in rows
+  }
+
+
+def cell_values(sweep: Sweep, row: str, split: str, column: str) -> np.ndarray:
+  """(S, N) per-token values of one row and split, tokens in the reference order."""
+  columns = COLUMNS[METRICS[sweep.metric]]
+  per_seed = [
+    _read_scores(sweep.eval_dir(row, s, split) / "scores.csv", columns) for s in sweep.seeds
+  ]
+  tokens = sorted(per_seed[0])
+  return np.array([[scores.get(t, {}).get(column, np.nan) for t in tokens] for scores in per_seed])
+
+
+def _two_stage(split: str) -> bool:
+  return resolve_split(split).two_stage_mapping is not None
+
+
+def _summary_scores(sweep: Sweep, row: str, split: str) -> np.ndarray:
+  """(S, 1) the summary score per seed (NAVSIM's two-stage aggregate for two-stage splits)."""
+  values = []
+  for s in sweep.seeds:
+    summary = json.loads((sweep.eval_dir(row, s, split) / "summary.json").read_text())
+    values.append([np.nan if summary.get("score") is None else float(summary["score"])])
+  return np.array(values)
+
+
+def table_rows(sweep: Sweep) -> list[dict]:
+  """One dict per (split, row): score and sub-metric intervals, paired difference to `full`."""
+  columns = COLUMNS[METRICS[sweep.metric]]
+  reference = REFERENCE if REFERENCE in sweep.rows else sweep.rows[0]
+  out = []
+  for split in sweep.splits:
+    two_stage = _two_stage(split)
+    ref = _summary_scores(sweep, reference, split) if two_stage else None
+    if not two_stage:
+      ref = cell_values(sweep, reference, split, "score")
+    for name in sweep.rows:
+      entry = {"split": pathlib.Path(split).stem, "row": name, "two_stage": two_stage}
+      score = (
+        _summary_scores(sweep, name, split)
+        if two_stage
+        else cell_values(sweep, name, split, "score")
+      )
+      entry["score"] = bootstrap_interval(score)
+      entry["diff"] = paired_difference(score, ref) if name != reference else None
+      entry["tokens"] = score.shape[1] if not two_stage else None
+      for c in columns:
+        if c == "score" or two_stage:
+          continue
+        entry[c] = bootstrap_interval(cell_values(sweep, name, split, c))
+      out.append(entry)
+  return out
+
+
+SHORT = {
+  "no_at_fault_collisions": "NC",
+  "drivable_area_compliance": "DAC",
+  "driving_direction_compliance": "DDC",
+  "traffic_light_compliance": "TLC",
+  "ego_progress": "EP",
+  "time_to_collision_within_bound": "TTC",
+  "lane_keeping": "LK",
+  "history_comfort": "HC",
+  "two_frame_extended_comfort": "EC",
+  "comfort": "C",
+}
+
+
+def write_table(sweep: Sweep) -> pathlib.Path:
+  """table.md, table.csv and epdms.png under `sweep.out`."""
+  rows = table_rows(sweep)
+  metric_name = sweep.metric.upper()
+  subs = [c for c in COLUMNS[METRICS[sweep.metric]] if c != "score"]
+  reference = REFERENCE if REFERENCE in sweep.rows else sweep.rows[0]
+  seeds = len(sweep.seeds)
+  lines = [
+    f"# Ablation: {', '.join(sweep.rows)} ({seeds} seed{'s' * (seeds > 1)})",
+    "",
+    f"{metric_name} and sub-metrics x 100: mean over seeds of the token means, [95 % bootstrap "
+    f"interval over seeds and tokens]; Δ: paired difference to `{reference}`. Two-stage splits: "
+    "NAVSIM's aggregate per seed, interval over seeds.",
+    "",
+  ]
+  for split in dict.fromkeys(r["split"] for r in rows):
+    lines += [
+      f"## {split}",
+      "",
+      f"| row | {metric_name} | Δ | " + " | ".join(SHORT.get(c, c) for c in subs) + " | about |",
+      "|---|---|---|" + "---|" * len(subs) + "---|",
+    ]
+    for r in (r for r in rows if r["split"] == split):
+      cells = [r["score"].format(), r["diff"].format() if r["diff"] else "-"]
+      cells += [f"{100 * r[c].mean:.1f}" if c in r else "-" for c in subs]
+      lines.append(f"| {r['row']} | " + " | ".join(cells) + f" | {ROWS[r['row']].about} |")
+    lines.append("")
+  (sweep.out / "table.md").write_text("\n".join(lines))
+  with open(sweep.out / "table.csv", "w", newline="") as f:
+    writer = csv.writer(f)
+    writer.writerow(
+      ["split", "row", "seeds", "tokens", "score", "score_low", "score_high"]
+      + ["diff", "diff_low", "diff_high"]
+      + [x for c in subs for x in (c, f"{c}_low", f"{c}_high")]
+    )
+    for r in rows:
+      d: Interval | None = r["diff"]
+      writer.writerow(
+        [r["split"], r["row"], seeds, r["tokens"] or ""]
+        + [r["score"].mean, r["score"].low, r["score"].high]
+        + ([d.mean, d.low, d.high] if d else ["", "", ""])
+        + [x for c in subs for x in ((r[c].mean, r[c].low, r[c].high) if c in r else ("",) * 3)]
+      )
+  _plot(rows, sweep.out / "epdms.png", metric_name)
+  return sweep.out / "table.md"
+
+
+def _plot(rows: list[dict], path: pathlib.Path, metric_name: str) -> None:
+  splits = list(dict.fromkeys(r["split"] for r in rows))
+  fig = Figure(figsize=(3.2 + 0.9 * len(rows) / max(len(splits), 1), 3.4), layout="constrained")
+  axes = fig.subplots(1, len(splits), squeeze=False)[0]
+  for ax, split in zip(axes, splits, strict=True):
+    mine = [r for r in rows if r["split"] == split]
+    mean = np.array([100 * r["score"].mean for r in mine])
+    err = np.array(
+      [
+        [100 * (r["score"].mean - r["score"].low) for r in mine],
+        [100 * (r["score"].high - r["score"].mean) for r in mine],
+      ]
+    )
+    ax.bar(range(len(mine)), mean, yerr=err, capsize=3, color="#4c72b0")
+    ax.set_xticks(range(len(mine)), [r["row"] for r in mine], rotation=30, ha="right")
+    ax.set_title(split, fontsize=9)
+    ax.set_ylabel(f"{metric_name} x 100 (95 % interval)")
+  fig.savefig(path, dpi=110)
+
+
+# ---------------------------------------------------------------------------------------------
+# Command line
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+  parser = argparse.ArgumentParser(
+    prog="python -m drivefuture_jax.runs.ablate",
+    description=__doc__,
+    formatter_class=argparse.RawDescriptionHelpFormatter,
+  )
+  parser.add_argument("--config", required=True, help="base config file[:variant]")
+  parser.add_argument("--rows", default="demo", help=f"rows and presets ({', '.join(PRESETS)})")
+  parser.add_argument("--seeds", type=int, default=3, help="seeds 0 .. N-1")
+  parser.add_argument("--splits", default="", help="evaluation splits (default data.test_split)")
+  parser.add_argument("--out", type=pathlib.Path, required=True)
+  parser.add_argument("--metric", choices=sorted(METRICS), default="epdms")
+  parser.add_argument("--workers", type=int, default=1, help="metric-cache processes")
+  parser.add_argument("--table-only", action="store_true", help="only rewrite the table")
+  parser.add_argument("--no-progress", action="store_true")
+  args, rest = parser.parse_known_args(argv)
+  overrides, unknown = split_overrides(rest)
+  if unknown:
+    parser.error(f"unrecognized arguments: {' '.join(unknown)}")
+  try:
+    config = load_config(args.config, overrides)
+    sweep = Sweep(
+      config=config,
+      rows=tuple(resolve_rows(args.rows)),
+      seeds=tuple(range(args.seeds)),
+      splits=tuple(s for s in args.splits.split(",") if s) or (config.data.test_split,),
+      out=args.out,
+      metric=args.metric,
+      workers=args.workers,
+    )
+    sweep.out.mkdir(parents=True, exist_ok=True)
+    table = (
+      write_table(sweep) if args.table_only else run_sweep(sweep, progress=not args.no_progress)
+    )
+  except (NavsimDataError, ValueError, KeyError, FileNotFoundError) as e:
+    print(f"error: {e}", file=sys.stderr)
+    return 2
+  print(table.read_text())
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
