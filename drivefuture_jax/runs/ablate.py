@@ -219,12 +219,13 @@ def _two_stage(split: str) -> bool:
   return resolve_split(split).two_stage_mapping is not None
 
 
-def _summary_scores(sweep: Sweep, row: str, split: str) -> np.ndarray:
-  """(S, 1) the summary score per seed (NAVSIM's two-stage aggregate for two-stage splits)."""
+def _summary_scores(sweep: Sweep, row: str, split: str, column: str = "score") -> np.ndarray:
+  """(S, 1) NAVSIM's two-stage aggregate of `column` per seed (summary.json's combined stage)."""
   values = []
   for s in sweep.seeds:
     summary = json.loads((sweep.eval_dir(row, s, split) / "summary.json").read_text())
-    values.append([np.nan if summary.get("score") is None else float(summary["score"])])
+    value = summary.get("two_stage", {}).get("combined", {}).get(column)
+    values.append([np.nan if value is None else float(value)])
   return np.array(values)
 
 
@@ -249,9 +250,15 @@ def table_rows(sweep: Sweep) -> list[dict]:
       entry["diff"] = paired_difference(score, ref) if name != reference else None
       entry["tokens"] = score.shape[1] if not two_stage else None
       for c in columns:
-        if c == "score" or two_stage:
+        if c == "score":
           continue
-        entry[c] = bootstrap_interval(cell_values(sweep, name, split, c))
+        values = (
+          _summary_scores(sweep, name, split, c)
+          if two_stage
+          else cell_values(sweep, name, split, c)
+        )
+        if np.isfinite(values).any(axis=1).all():
+          entry[c] = bootstrap_interval(values)
       out.append(entry)
   return out
 
