@@ -11,11 +11,15 @@ targets, then the scorer; a finished scorer workdir is not trained again, an int
 resumes from its last epoch's checkpoint.
 """
 
+import sys
+
 from absl import app, flags, logging
 from ml_collections import config_flags
 
+from drivefuture_jax.data.navsim import NavsimDataError
 from drivefuture_jax.runs.scorer_training import is_scorer_config, train_scorer_run
 from drivefuture_jax.runs.training import train
+from drivefuture_jax.training.checkpointing import CheckpointError
 from drivefuture_jax.training.compile_cache import enable_compilation_cache
 
 _CONFIG = config_flags.DEFINE_config_file(
@@ -31,7 +35,10 @@ def main(argv):
   logging.set_verbosity(logging.WARNING)  # orbax reports every save at INFO
   enable_compilation_cache()
   if is_scorer_config(_CONFIG.value):
-    result = train_scorer_run(_CONFIG.value, _WORKDIR.value, max_steps=_MAX_STEPS.value)
+    try:
+      result = train_scorer_run(_CONFIG.value, _WORKDIR.value, max_steps=_MAX_STEPS.value)
+    except (NavsimDataError, CheckpointError) as e:
+      sys.exit(f"error: {e}")
     how = "trained" if result.trained else "already trained"
     print(f"scorer {how} to step {result.step}; checkpoints in {result.workdir / 'checkpoints'}")
     return

@@ -1,9 +1,9 @@
 """CPU-sized GTRS-Dense scorer for the synthetic world (a few minutes on a laptop's CPU).
 
 configs/demo.py (the demo planner's data settings and feature cache) with the `scorer` section of
-configs/scorer_navtrain.py shrunk: a tiny CNN, width 64, 2 decoder layers, 256 vocabulary
-entries for training and 128 at inference (a synthetic training split holds a few hundred
-scenes), batch 8, 10 epochs.
+configs/scorer_navtrain.py shrunk: a tiny CNN, width 64, 2 decoder layers, 128 vocabulary
+entries for training and 64 at inference (k-means needs at least as many human trajectories:
+the README demo's world, 8 logs, has 162 training scenes), batch 8, 10 epochs.
 """
 
 import importlib.util
@@ -23,8 +23,8 @@ def _module(name: str):
 def get_config() -> ml_collections.ConfigDict:
   c = _module("demo.py").get_config()
   s = c.scorer = _module("scorer_navtrain.py").scorer_section()
-  s.vocab_size = 256
-  s.inference_vocab_size = 128
+  s.vocab_size = 128
+  s.inference_vocab_size = 64
   s.vocab_split = c.data.train_split
   s.target_workers = 2
   s.target_chunk = 256
@@ -36,7 +36,7 @@ def get_config() -> ml_collections.ConfigDict:
   m.num_heads = 4
   m.ffn_dim = 128
   m.num_layers = 2
-  m.attention_block = 0  # 256 candidates: one block
+  m.attention_block = 0  # 128 + 64 candidates: one block
   m.dtype = "float32"  # bfloat16 matmuls are slower than float32 on CPUs
   t = s.train
   t.learning_rate = 5e-4

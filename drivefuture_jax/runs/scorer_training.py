@@ -28,8 +28,8 @@ Workdir:
 
 A rerun of a finished workdir trains nothing (it says so). An interrupted run resumes from its
 last checkpoint (at most one epoch lost) bit for bit: the batch order is fixed by (seed, epoch)
-and the vocabulary dropout by the step. A workdir trained with another `scorer` or `model`
-section is refused.
+and the vocabulary dropout by the step. A workdir with a checkpoint of another `scorer` or
+`model` section is refused.
 
 `load_trained_scorer(workdir)` restores a finished (or any checkpointed) scorer run for
 evaluate.py's `--scorer`; `check_scorer_inputs` refuses a scorer whose images differ from the
@@ -135,13 +135,25 @@ def _vocabulary(
   what: str,
   progress: bool,
 ) -> Vocabulary:
-  """The workdir's vocabulary `out`: kept from an earlier run, copied from `source`, or built."""
+  """The workdir's vocabulary `out`: kept from an earlier run, copied from `source`, or built.
+
+  A kept file is used when it is what the settings ask for (the source file's content, or the
+  size, seed and split); otherwise it is replaced (only possible before training started: a
+  workdir with a checkpoint refuses other settings).
+  """
+  wanted = None if source is None else load_vocabulary(source)
   if out.is_file():
-    vocab = load_vocabulary(out)
-    _say(progress, f"{what} vocabulary: {vocab.size} entries, kept from {out}")
-    return vocab
-  if source is not None:
-    vocab = load_vocabulary(source)
+    kept = load_vocabulary(out)
+    if wanted is not None:
+      same = kept.content_hash() == wanted.content_hash()
+    else:
+      same = (kept.size, kept.seed, kept.split) == (size, seed, split)
+    if same:
+      _say(progress, f"{what} vocabulary: {kept.size} entries, kept from {out}")
+      return kept
+    _say(progress, f"{what} vocabulary in {out} is not the configured one: replacing it")
+  if wanted is not None:
+    vocab = wanted
     note = f" (scorer.{what}_vocab_size {size} is not used)" if vocab.size != size else ""
     _say(progress, f"{what} vocabulary: {vocab.size} entries from {source}{note}")
   else:
@@ -211,11 +223,13 @@ def train_scorer_run(
   workdir = pathlib.Path(workdir)
   workdir.mkdir(parents=True, exist_ok=True)
   record = build.record(config)
-  check_config_matches(workdir, record, sections=CHECKED_SECTIONS)
   previous = _read_run_file(workdir)
   checkpointer = Checkpointer(workdir, max_to_keep=2)
   try:
     latest = checkpointer.latest_step()
+    if latest is not None:
+      # Before the first checkpoint the settings may change (a run that failed on its data).
+      check_config_matches(workdir, record, sections=CHECKED_SECTIONS)
     if previous.get("finished") and previous.get("max_steps") == max_steps and latest is not None:
       _say(
         progress,
@@ -262,8 +276,8 @@ def train_scorer_run(
       workers=vs.target_workers,
       progress=progress,
     )
-    done = "all kept, none built" if not report.built else f"{report.built} built"
-    _say(progress, f"scorer targets: {report.summary()}; {done}")
+    kept = "; all kept from an earlier run" if not report.built and report.reused else ""
+    _say(progress, f"scorer targets: {report.summary()}{kept}")
     if report.built:
       _say(progress, f"  {report.trajectories_per_second:.0f} trajectories/s")
     for token, reason in list(report.failed.items())[:3]:
