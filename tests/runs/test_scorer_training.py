@@ -10,6 +10,7 @@ import pytest
 from flax import nnx
 
 import evaluate
+from drivefuture_jax.runs import build
 from drivefuture_jax.runs.cache import open_feature_cache
 from drivefuture_jax.runs.configs import load_config
 from drivefuture_jax.runs.evaluation import evaluate_planner
@@ -115,6 +116,19 @@ def test_interrupted_run_resumes_to_the_uninterrupted_result(scorer_run, tmp_pat
   assert [h["step"] for h in second.history] == list(range(3, result.step + 1))
   a, b = load_trained_scorer(workdir), load_trained_scorer(tmp_path)
   jax.tree.map(np.testing.assert_array_equal, a.params, b.params)
+
+
+def test_settings_may_change_until_the_first_checkpoint(scorer_run, tmp_path, capsys):
+  """A run that stopped before training (bad data, say) reruns in place with a fixed config."""
+  workdir, _ = scorer_run
+  shutil.copy(workdir / INFERENCE_VOCAB_FILE, tmp_path / VOCAB_FILE)  # 6 entries, not 12
+  (tmp_path / "config.json").write_text(
+    json.dumps(build.record(scorer_config(["scorer.vocab_size=6"])))
+  )
+  result = train_scorer_run(scorer_config(), tmp_path, progress=True, max_steps=1)
+  assert result.step == 1 and load_vocabulary(tmp_path / VOCAB_FILE).size == 12
+  assert "is not the configured one: replacing it" in capsys.readouterr().out
+  assert json.loads((tmp_path / "config.json").read_text())["scorer"]["vocab_size"] == 12
 
 
 @pytest.mark.slow
