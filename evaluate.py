@@ -29,7 +29,8 @@ import pathlib
 import sys
 from pathlib import Path
 
-from drivefuture_jax.data.navsim import NavsimDataError, NavsimPaths
+from drivefuture_jax.data.errors import NavsimDataError
+from drivefuture_jax.data.paths import NavsimPaths
 from drivefuture_jax.metrics.pdm.caching import default_workers
 from drivefuture_jax.metrics.pdm.split_scoring import (
   METRICS,

@@ -16,7 +16,7 @@ import sys
 from absl import app, flags, logging
 from ml_collections import config_flags
 
-from drivefuture_jax.data.navsim import NavsimDataError
+from drivefuture_jax.data.errors import NavsimDataError
 from drivefuture_jax.runs.scorer_training import is_scorer_config, train_scorer_run
 from drivefuture_jax.runs.training import train
 from drivefuture_jax.training.checkpointing import CheckpointError

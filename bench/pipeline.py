@@ -27,7 +27,7 @@ sys.path.insert(0, str(ROOT))
 
 from drivefuture_jax.data import cache as feature_cache  # noqa: E402
 from drivefuture_jax.data import pipeline  # noqa: E402
-from drivefuture_jax.data.navsim import NavsimPaths  # noqa: E402
+from drivefuture_jax.data.paths import NavsimPaths  # noqa: E402
 from drivefuture_jax.runs import build  # noqa: E402
 from drivefuture_jax.runs.configs import load_config  # noqa: E402
 

@@ -49,7 +49,7 @@ def arc_vocabulary(size: int, seed: int = 0):
 
 def measure(vocab_size: int, scenes: int, workers: int, chunk: int, root: Path) -> float:
   """Trajectories per second of `build_targets` on `scenes` scenes of a generated world."""
-  from drivefuture_jax.data.navsim import NavsimPaths
+  from drivefuture_jax.data.paths import NavsimPaths
   from drivefuture_jax.data.splits import resolve_split
   from drivefuture_jax.data.synthetic import generate
   from drivefuture_jax.metrics.pdm import caching

@@ -106,7 +106,7 @@ def trajectory_sets(scene, seed: int) -> dict:
 
 def write_sets(world: Path, split: str, out: Path, seed: int) -> int:
   """Writes out/<set>.json ({token: poses}) for every token of a split; returns the count."""
-  from drivefuture_jax.data.navsim import NavsimPaths
+  from drivefuture_jax.data.paths import NavsimPaths
   from drivefuture_jax.data.splits import resolve_split
 
   paths = NavsimPaths(openscene_data_root=world / "openscene", nuplan_maps_root=world / "maps")
@@ -384,7 +384,7 @@ def _official_final_scores(df, split_file, sampling, *, two_stage: bool):
 
 def ours(world: Path, split: str, version: str, human_filter: str, traffic: str, sets: Path, out):
   """Scores every set with our scorer; returns {set: {token: row}} and our PDM-Closed poses."""
-  from drivefuture_jax.data.navsim import NavsimPaths
+  from drivefuture_jax.data.paths import NavsimPaths
   from drivefuture_jax.data.splits import resolve_split
   from drivefuture_jax.metrics.pdm import caching
   from drivefuture_jax.metrics.pdm.split_scoring import load_predictions, score_predictions

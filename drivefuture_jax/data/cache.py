@@ -38,8 +38,9 @@ import numpy as np
 from PIL import Image
 
 from drivefuture_jax.data import maps
+from drivefuture_jax.data.errors import NavsimDataError, SensorFileError
 from drivefuture_jax.data.features import FeatureSettings, compute_features
-from drivefuture_jax.data.navsim import NavsimDataError, NavsimPaths, SensorFileError
+from drivefuture_jax.data.paths import NavsimPaths
 from drivefuture_jax.data.scenes import (
   SceneWindow,
   load_synthetic_scene,

@@ -43,7 +43,8 @@ import shapely
 from PIL import Image, ImageDraw, UnidentifiedImageError
 
 from drivefuture_jax import paper
-from drivefuture_jax.data.navsim import Annotations, SensorFileError
+from drivefuture_jax.data.errors import SensorFileError
+from drivefuture_jax.data.logs import Annotations
 from drivefuture_jax.data.scenes import Scene
 from drivefuture_jax.geometry import box_corners, global_to_local_points
 

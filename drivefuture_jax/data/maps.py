@@ -26,7 +26,8 @@ from typing import Any
 import numpy as np
 import shapely
 
-from drivefuture_jax.data.navsim import ENV_NUPLAN_MAPS_ROOT, MapError, NavsimPaths, RouteError
+from drivefuture_jax.data.errors import MapError, RouteError
+from drivefuture_jax.data.paths import ENV_NUPLAN_MAPS_ROOT, NavsimPaths
 
 NUPLAN_MAP_VERSION = "nuplan-maps-v1.0"
 """Map version folder and json name; hard-coded in NAVSIM (NUPLAN_MAP_VERSION is not read)."""

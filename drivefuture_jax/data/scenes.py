@@ -21,25 +21,25 @@ from typing import Any
 import numpy as np
 
 from drivefuture_jax import geometry
-from drivefuture_jax.data.navsim import (
-  SYNTHETIC_TOKEN_LENGTH,
-  CameraInfo,
+from drivefuture_jax.data.errors import (
   FrameFormatError,
   LogFileError,
-  LogFrame,
-  OpaqueObject,
   RouteError,
   SceneTokenError,
   SensorFileError,
+)
+from drivefuture_jax.data.logs import (
+  SYNTHETIC_TOKEN_LENGTH,
+  CameraInfo,
+  LogFrame,
   TrafficLights,
-  load_camera_image,
-  load_lidar_pcd,
   load_log_dicts,
-  load_pickle,
   parse_frame,
   parse_synthetic_frame,
   parse_traffic_lights,
 )
+from drivefuture_jax.data.pickles import OpaqueObject, load_pickle
+from drivefuture_jax.data.sensors import load_camera_image, load_lidar_pcd
 
 
 def _token_tuple(values: Iterable[Any] | None, name: str) -> tuple[str, ...] | None:

@@ -48,11 +48,9 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from drivefuture_jax.data.navsim import (
-  SYNTHETIC_TOKEN_LENGTH,
-  NavsimPaths,
-  SplitError,
-)
+from drivefuture_jax.data.errors import SplitError
+from drivefuture_jax.data.logs import SYNTHETIC_TOKEN_LENGTH
+from drivefuture_jax.data.paths import NavsimPaths
 from drivefuture_jax.data.scenes import SceneFilter, SceneLoader
 
 # Shipped inside the package (package data), so an installed copy has them too.

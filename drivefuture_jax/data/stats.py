@@ -28,7 +28,8 @@ from typing import Any
 import numpy as np
 
 from drivefuture_jax import paper
-from drivefuture_jax.data.navsim import NavsimDataError, NavsimPaths
+from drivefuture_jax.data.errors import NavsimDataError
+from drivefuture_jax.data.paths import NavsimPaths
 from drivefuture_jax.data.splits import Split, resolve_split
 from drivefuture_jax.progress import progress_bar
 

@@ -8,7 +8,7 @@ pickling, so that NAVSIM's tooling loads the file as its own objects.
 Shapes: poses (8, 3) local rear-axle (x, y, heading) at 0.5 s, float32.
 
 The file loads under numpy 1.x and 2.x alike (NAVSIM pins numpy 1.x): it is written with
-`navsim.numpy1_pickle`, which names numpy's array reconstruction `numpy.core.multiarray` (as
+`pickles.numpy1_pickle`, which names numpy's array reconstruction `numpy.core.multiarray` (as
 numpy 1 pickles do, and numpy 2 still reads quietly) instead of numpy 2's `numpy._core`.
 """
 
@@ -25,7 +25,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from drivefuture_jax.data.navsim import numpy1_pickle
+from drivefuture_jax.data.pickles import numpy1_pickle
 
 _TRAJ_MODULE = "navsim.common.dataclasses"
 _SAMPLING_MODULE = "nuplan.planning.simulation.trajectory.trajectory_sampling"

@@ -38,7 +38,7 @@ import ml_collections
 import numpy as np
 from matplotlib.figure import Figure
 
-from drivefuture_jax.data.navsim import NavsimDataError
+from drivefuture_jax.data.errors import NavsimDataError
 from drivefuture_jax.data.splits import resolve_split
 from drivefuture_jax.metrics.intervals import Interval, bootstrap_interval, paired_difference
 from drivefuture_jax.metrics.pdm.split_scoring import COLUMNS, METRICS

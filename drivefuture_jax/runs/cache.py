@@ -19,7 +19,8 @@ import ml_collections
 from jax.experimental import multihost_utils
 
 from drivefuture_jax.data.cache import CacheError, FeatureCache, build_cache, default_cache_dir
-from drivefuture_jax.data.navsim import NavsimDataError, NavsimPaths
+from drivefuture_jax.data.errors import NavsimDataError
+from drivefuture_jax.data.paths import NavsimPaths
 from drivefuture_jax.data.splits import Split, resolve_split
 from drivefuture_jax.runs import build
 from drivefuture_jax.runs.configs import load_config, split_overrides

@@ -33,7 +33,7 @@ from flax import nnx
 
 from drivefuture_jax import viz
 from drivefuture_jax.data import pipeline
-from drivefuture_jax.data.navsim import NavsimPaths
+from drivefuture_jax.data.paths import NavsimPaths
 from drivefuture_jax.data.splits import resolve_split
 from drivefuture_jax.diffusion.sampler import make_sample_fn
 from drivefuture_jax.metrics.pdm import caching, scorer

@@ -36,7 +36,7 @@ from flax import nnx
 
 from drivefuture_jax.data import maps
 from drivefuture_jax.data.features import compute_features
-from drivefuture_jax.data.navsim import NavsimPaths
+from drivefuture_jax.data.paths import NavsimPaths
 from drivefuture_jax.data.splits import resolve_split
 from drivefuture_jax.data.synthetic import generate
 from drivefuture_jax.diffusion.guidance import PFGSchedule, step_weights

@@ -50,7 +50,7 @@ import numpy as np
 from flax import nnx
 
 from drivefuture_jax.data.cache import FeatureCache
-from drivefuture_jax.data.navsim import NavsimPaths
+from drivefuture_jax.data.paths import NavsimPaths
 from drivefuture_jax.runs import build
 from drivefuture_jax.runs.cache import open_feature_cache
 from drivefuture_jax.runs.configs import load_run_config

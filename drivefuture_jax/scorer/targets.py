@@ -49,7 +49,8 @@ from pathlib import Path
 
 import numpy as np
 
-from drivefuture_jax.data.navsim import NavsimDataError, NavsimPaths
+from drivefuture_jax.data.errors import NavsimDataError
+from drivefuture_jax.data.paths import NavsimPaths
 from drivefuture_jax.data.splits import Split, resolve_split
 from drivefuture_jax.metrics.pdm import caching
 from drivefuture_jax.metrics.pdm import scorer as pdm_scorer

@@ -26,7 +26,7 @@ import numpy as np
 import optax
 from flax import nnx
 
-from drivefuture_jax.data.navsim import NavsimDataError
+from drivefuture_jax.data.errors import NavsimDataError
 from drivefuture_jax.progress import progress_bar
 from drivefuture_jax.scorer import METRICS
 from drivefuture_jax.scorer.loss import (

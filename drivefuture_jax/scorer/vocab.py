@@ -34,7 +34,8 @@ from typing import Any
 import numpy as np
 
 from drivefuture_jax.data.cache import FeatureCache
-from drivefuture_jax.data.navsim import NavsimDataError, NavsimPaths
+from drivefuture_jax.data.errors import NavsimDataError
+from drivefuture_jax.data.paths import NavsimPaths
 from drivefuture_jax.data.splits import Split, resolve_split
 from drivefuture_jax.progress import progress_bar
 from drivefuture_jax.scorer.select import interpolate_to_10hz, to_2hz

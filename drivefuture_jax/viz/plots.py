@@ -575,7 +575,7 @@ def project_to_image(points: np.ndarray, camera: Any, *, near: float = 0.5):
 
   Args:
     points: (N, 3) points in the ego (LiDAR) frame.
-    camera: a `drivefuture_jax.data.navsim.CameraInfo`.
+    camera: a `drivefuture_jax.data.logs.CameraInfo`.
     near: points closer than this in front of the camera are marked not visible.
 
   Returns:

@@ -26,7 +26,8 @@ import pytest
 import shapely
 from PIL import Image
 
-from drivefuture_jax.data.navsim import CAMERA_NAMES, NavsimPaths
+from drivefuture_jax.data.logs import CAMERA_NAMES
+from drivefuture_jax.data.paths import NavsimPaths
 
 CRS = "EPSG:32619"
 

@@ -10,7 +10,7 @@ from pathlib import Path
 
 from drivefuture_jax.data import maps
 from drivefuture_jax.data.features import FeatureSettings
-from drivefuture_jax.data.navsim import NavsimPaths
+from drivefuture_jax.data.paths import NavsimPaths
 from drivefuture_jax.data.synthetic import generate
 
 WORLD_IMAGE_SIZE = (96, 54)  # (width, height) of the synthetic camera images

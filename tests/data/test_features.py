@@ -11,7 +11,8 @@ from PIL import Image
 
 from drivefuture_jax.data import features as F
 from drivefuture_jax.data import maps, stats
-from drivefuture_jax.data.navsim import Annotations, SensorFileError, parse_frame
+from drivefuture_jax.data.errors import SensorFileError
+from drivefuture_jax.data.logs import Annotations, parse_frame
 from drivefuture_jax.data.scenes import Scene, SceneMetadata
 from drivefuture_jax.runs import build
 from drivefuture_jax.runs.configs import load_config

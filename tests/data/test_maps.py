@@ -13,14 +13,9 @@ import shapely
 from hypothesis import HealthCheck, given, settings
 
 from drivefuture_jax.data import maps
-from drivefuture_jax.data.navsim import (
-  DataRootError,
-  MapError,
-  NavsimDataError,
-  NavsimPaths,
-  RouteError,
-  TrafficLights,
-)
+from drivefuture_jax.data.errors import DataRootError, MapError, NavsimDataError, RouteError
+from drivefuture_jax.data.logs import TrafficLights
+from drivefuture_jax.data.paths import NavsimPaths
 
 from .conftest import write_maps_root, write_tiny_map
 

@@ -13,19 +13,19 @@ import pytest
 import yaml
 from hypothesis import HealthCheck, given, settings
 
-from drivefuture_jax.data import navsim, scenes, splits
-from drivefuture_jax.data.navsim import (
-  CAMERA_NAMES,
+from drivefuture_jax.data import logs, scenes, sensors, splits
+from drivefuture_jax.data.errors import (
   DataRootError,
   FrameFormatError,
   LogFileError,
   NavsimDataError,
-  NavsimPaths,
   RouteError,
   SceneTokenError,
   SensorFileError,
   SplitError,
 )
+from drivefuture_jax.data.logs import CAMERA_NAMES
+from drivefuture_jax.data.paths import NavsimPaths
 from drivefuture_jax.data.scenes import SceneFilter, SceneLoader, filter_scenes
 
 from .conftest import ego_pose_at, make_frame, token_of
@@ -53,11 +53,11 @@ def _relative_by_matrices(origin, poses):
 def test_quaternion_yaw_pure_rotations_and_pyquaternion_convention():
   for yaw in (-3.0, -1.0, 0.0, 0.4, 2.9):
     q = [np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)]
-    np.testing.assert_allclose(navsim.quaternion_yaw(q), yaw, atol=1e-12)
+    np.testing.assert_allclose(logs.quaternion_yaw(q), yaw, atol=1e-12)
   # Unnormalised input is normalised first; the yaw of a tilted quaternion follows pyquaternion's
   # yaw_pitch_roll: atan2(2 (wz - xy), |q|^2 - 2 (y^2 + z^2)) = atan2(2.24, 3.52), |q|^2 = 4.56.
-  np.testing.assert_allclose(navsim.quaternion_yaw([2.0, 0.2, 0.4, 0.6]), np.arctan2(2.24, 3.52))
-  batch = navsim.quaternion_yaw(np.array([[1.0, 0, 0, 0], [0, 0, 0, 1.0]]))
+  np.testing.assert_allclose(logs.quaternion_yaw([2.0, 0.2, 0.4, 0.6]), np.arctan2(2.24, 3.52))
+  batch = logs.quaternion_yaw(np.array([[1.0, 0, 0, 0], [0, 0, 0, 1.0]]))
   np.testing.assert_allclose(batch, [0.0, np.pi])
 
 
@@ -92,7 +92,7 @@ def test_paths_layout(paths, openscene_root):
 
 
 def test_load_log_reads_every_key(openscene_root):
-  frames = navsim.load_log(openscene_root / "navsim_logs" / "mini" / "log_a.pkl")
+  frames = logs.load_log(openscene_root / "navsim_logs" / "mini" / "log_a.pkl")
   assert len(frames) == 20
   f = frames[4]
   assert f.token == token_of(1, 4) and f.log_name == "log_a" and f.map_location == "us-ma-boston"
@@ -121,7 +121,7 @@ def test_load_log_reads_every_key(openscene_root):
 def test_frame_without_annotations_is_hidden_test_data():
   raw = make_frame("log", 1, 0)
   del raw["anns"]
-  assert navsim.parse_frame(raw).annotations is None
+  assert logs.parse_frame(raw).annotations is None
 
 
 @pytest.mark.parametrize(
@@ -142,22 +142,22 @@ def test_malformed_frame_names_file_and_key(mutate, message):
   raw = make_frame("log", 1, 1)
   mutate(raw)
   with pytest.raises(FrameFormatError, match=message) as info:
-    navsim.parse_frame(raw, where="log file x.pkl frame 1")
+    logs.parse_frame(raw, where="log file x.pkl frame 1")
   assert "x.pkl frame 1" in str(info.value)
 
 
 def test_missing_truncated_and_foreign_logs(tmp_path, openscene_root):
   with pytest.raises(LogFileError, match="does not exist"):
-    navsim.load_log(tmp_path / "absent.pkl")
+    logs.load_log(tmp_path / "absent.pkl")
   good = (openscene_root / "navsim_logs" / "mini" / "log_b.pkl").read_bytes()
   truncated = tmp_path / "truncated.pkl"
   truncated.write_bytes(good[: len(good) // 2])
   with pytest.raises(LogFileError, match="truncated"):
-    navsim.load_log(truncated)
+    logs.load_log(truncated)
   not_a_list = tmp_path / "dict.pkl"
   not_a_list.write_bytes(pickle.dumps({"token": "x"}))
   with pytest.raises(LogFileError, match="not a non-empty list"):
-    navsim.load_log(not_a_list)
+    logs.load_log(not_a_list)
   assert issubclass(LogFileError, NavsimDataError) and issubclass(NavsimDataError, ValueError)
 
 
@@ -169,7 +169,7 @@ def test_pickle_cannot_run_code(tmp_path):
   path = tmp_path / "evil.pkl"
   path.write_bytes(pickle.dumps([Evil()]))
   with pytest.raises(LogFileError, match="refusing to load subprocess"):
-    navsim.load_log(path)
+    logs.load_log(path)
   assert not (tmp_path / "pwned").exists()
 
   class OpensFile:
@@ -178,7 +178,7 @@ def test_pickle_cannot_run_code(tmp_path):
 
   path.write_bytes(pickle.dumps([OpensFile()]))
   with pytest.raises(LogFileError, match="refusing to load numpy"):
-    navsim.load_log(path)
+    logs.load_log(path)
   assert not (tmp_path / "made.bin").exists()
 
 
@@ -204,16 +204,16 @@ def test_lidar_pcd_binary_and_ascii(tmp_path):
   )
   binary = tmp_path / "b.pcd"
   binary.write_bytes((header + "DATA binary\n").encode() + points.tobytes())
-  np.testing.assert_array_equal(navsim.load_lidar_pcd(binary), points.T)
+  np.testing.assert_array_equal(sensors.load_lidar_pcd(binary), points.T)
   ascii_file = tmp_path / "a.pcd"
   rows = "\n".join(" ".join(str(v) for v in row) for row in points)
   ascii_file.write_text(header + "DATA ascii\n" + rows + "\n")
-  np.testing.assert_array_equal(navsim.load_lidar_pcd(ascii_file), points.T)
+  np.testing.assert_array_equal(sensors.load_lidar_pcd(ascii_file), points.T)
   with pytest.raises(SensorFileError, match="data bytes"):
     binary.write_bytes((header + "DATA binary\n").encode() + points.tobytes()[:10])
-    navsim.load_lidar_pcd(binary)
+    sensors.load_lidar_pcd(binary)
   with pytest.raises(SensorFileError, match="does not exist"):
-    navsim.load_lidar_pcd(tmp_path / "none.pcd")
+    sensors.load_lidar_pcd(tmp_path / "none.pcd")
 
 
 # --- SceneFilter windows ------------------------------------------------------------------------
@@ -582,7 +582,7 @@ def test_fuzz_log_bytes_raise_only_our_errors(tmp_path, data, cut):
     path = tmp_path / "fuzz.pkl"
     path.write_bytes(blob)
     try:
-      navsim.load_log(path)
+      logs.load_log(path)
     except NavsimDataError:
       pass
 
@@ -605,8 +605,8 @@ _values = st.one_of(
 @given(
   drop=st.sets(st.sampled_from(sorted(make_frame("l", 1, 0))), max_size=3),
   replace=st.dictionaries(st.sampled_from(sorted(make_frame("l", 1, 0))), _values, max_size=3),
-  cam_replace=st.dictionaries(st.sampled_from(list(navsim.CAMERA_KEYS)), _values, max_size=2),
-  ann_replace=st.dictionaries(st.sampled_from(list(navsim.ANNOTATION_KEYS)), _values, max_size=2),
+  cam_replace=st.dictionaries(st.sampled_from(list(logs.CAMERA_KEYS)), _values, max_size=2),
+  ann_replace=st.dictionaries(st.sampled_from(list(logs.ANNOTATION_KEYS)), _values, max_size=2),
 )
 def test_fuzz_frame_dicts_raise_only_frame_errors(drop, replace, cam_replace, ann_replace):
   raw = make_frame("log", 1, 2)
@@ -618,7 +618,7 @@ def test_fuzz_frame_dicts_raise_only_frame_errors(drop, replace, cam_replace, an
   if isinstance(raw.get("anns"), dict):
     raw["anns"].update(ann_replace)
   try:
-    frame = navsim.parse_frame(raw)
+    frame = logs.parse_frame(raw)
   except FrameFormatError:
     return
   assert frame.ego_pose.shape == (3,) and len(frame.cameras) == 8
@@ -675,7 +675,7 @@ def test_round_trip_synthetic_world(tmp_path):
     assert len(loader) > 0, loader.report.summary()
     token = loader.tokens[len(loader) // 2]
     scene = loader.get_scene(token)
-    raw = navsim.load_log_dicts(loader.windows[token].log_path)
+    raw = logs.load_log_dicts(loader.windows[token].log_path)
     current = next(f for f in raw if f["token"] == token)
     np.testing.assert_allclose(
       scene.current_frame.ego_pose[:2], np.asarray(current["ego2global_translation"])[:2]

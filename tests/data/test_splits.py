@@ -10,7 +10,7 @@ import pytest
 import yaml
 
 from drivefuture_jax.data import splits
-from drivefuture_jax.data.navsim import SplitError
+from drivefuture_jax.data.errors import SplitError
 from drivefuture_jax.data.scenes import SceneFilter
 
 from .conftest import token_of

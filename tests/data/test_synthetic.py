@@ -16,7 +16,7 @@ import yaml
 from pyogrio.raw import read as ogr_read
 from shapely.geometry import Polygon
 
-from drivefuture_jax.data import navsim, synthetic
+from drivefuture_jax.data import pickles, sensors, synthetic
 from drivefuture_jax.data.synthetic import generator, traffic
 from drivefuture_jax.data.synthetic.render import CAMERA_NAMES
 from drivefuture_jax.data.synthetic.world import GREEN, LOCATIONS, RED, YELLOW, build_world
@@ -254,7 +254,7 @@ def test_every_log_frame_has_its_point_cloud(world_root):
         np.testing.assert_array_equal(f["lidar2ego"], np.eye(4))
         if k % 7:
           continue
-        points = navsim.load_lidar_pcd(osr / "sensor_blobs" / split / f["lidar_path"])
+        points = sensors.load_lidar_pcd(osr / "sensor_blobs" / split / f["lidar_path"])
         assert points.shape[0] == 6 and 1000 < points.shape[1] < 5000, points.shape
         assert np.all(np.hypot(points[0], points[1]) < 85.0)
 
@@ -310,13 +310,13 @@ def test_stage_two_scenes_are_complete_and_plausible(world_root):
 
 def test_pickles_name_numpy_core_so_numpy_1_loads_them(world_root):
   # NAVSIM pins numpy 1.23/1.24, which has no `numpy._core` (numpy 2's name for it).
-  pickles = sorted((world_root / "openscene").rglob("*.pkl"))
-  assert len(pickles) > 5
-  for path in pickles[:: max(1, len(pickles) // 8)]:
+  files = sorted((world_root / "openscene").rglob("*.pkl"))
+  assert len(files) > 5
+  for path in files[:: max(1, len(files) // 8)]:
     data = path.read_bytes()
     names = [arg for op, arg, _ in pickletools.genops(data) if "GLOBAL" in op.name]
     assert names and not [n for n in names if n.startswith("numpy._core")], path
   obj = {"a": np.arange(3.0), "s": np.float32(2.5), "u": np.array(["car"], dtype="<U16")}
-  back = pickle.loads(navsim.numpy1_pickle(obj))
+  back = pickle.loads(pickles.numpy1_pickle(obj))
   np.testing.assert_array_equal(back["a"], obj["a"])
   assert back["s"] == np.float32(2.5) and back["u"].dtype == obj["u"].dtype

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from drivefuture_jax.data import navsim
+from drivefuture_jax.data import sensors
 from drivefuture_jax.data.synthetic import lidar, traffic
 from drivefuture_jax.data.synthetic.render import build_raster
 from drivefuture_jax.data.synthetic.world import LOCATIONS, build_world
@@ -89,7 +89,7 @@ def test_pcd_header_is_what_nuplan_parses_and_round_trips(tmp_path):
   np.testing.assert_array_equal(decoded, points)
   path = tmp_path / "x.pcd"
   path.write_bytes(data)
-  np.testing.assert_array_equal(navsim.load_lidar_pcd(path), points)
+  np.testing.assert_array_equal(sensors.load_lidar_pcd(path), points)
   # Intensity is rounded and clipped to a byte.
   points[3, 0] = 300.4
   assert _file_intensity(lidar.encode_pcd(points), offset)[0] == 255

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from drivefuture_jax.data.navsim import NavsimPaths
+from drivefuture_jax.data.paths import NavsimPaths
 from drivefuture_jax.data.splits import resolve_split
 from drivefuture_jax.metrics.pdm import caching, metric_cache, simulation
 from drivefuture_jax.metrics.pdm.split_scoring import COLUMNS, load_predictions, score_predictions

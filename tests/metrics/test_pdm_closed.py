@@ -12,7 +12,7 @@ import shapely
 from scipy.interpolate import interp1d
 
 from drivefuture_jax.data.maps import get_map
-from drivefuture_jax.data.navsim import NavsimPaths
+from drivefuture_jax.data.paths import NavsimPaths
 from drivefuture_jax.data.splits import resolve_split
 from drivefuture_jax.geometry import with_vertex_headings
 from drivefuture_jax.metrics.pdm import builder, pdm_closed, scene_inputs, toy_scene

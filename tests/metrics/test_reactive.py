@@ -7,7 +7,7 @@ at x = 0 with 10 m/s. Vehicles snap to the lane baseline and follow it with IDM.
 import numpy as np
 import pytest
 
-from drivefuture_jax.data.navsim import NavsimPaths
+from drivefuture_jax.data.paths import NavsimPaths
 from drivefuture_jax.data.splits import resolve_split
 from drivefuture_jax.data.synthetic import generate
 from drivefuture_jax.geometry import box_corners

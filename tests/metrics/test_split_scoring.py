@@ -12,7 +12,7 @@ import pytest
 
 import evaluate as evaluate_cli
 from drivefuture_jax.data.maps import get_map
-from drivefuture_jax.data.navsim import NavsimPaths
+from drivefuture_jax.data.paths import NavsimPaths
 from drivefuture_jax.data.splits import TwoStageGroup, TwoStageMapping, resolve_split
 from drivefuture_jax.data.synthetic import generate
 from drivefuture_jax.metrics import submission

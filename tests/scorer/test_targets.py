@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from drivefuture_jax.data.navsim import NavsimPaths
+from drivefuture_jax.data.paths import NavsimPaths
 from drivefuture_jax.data.splits import resolve_split
 from drivefuture_jax.metrics.pdm import caching
 from drivefuture_jax.metrics.pdm import scorer as pdm_scorer

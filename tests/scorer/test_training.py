@@ -8,7 +8,7 @@ from flax import nnx
 
 from drivefuture_jax.data.cache import FeatureCache, build_cache
 from drivefuture_jax.data.features import FeatureSettings
-from drivefuture_jax.data.navsim import NavsimPaths
+from drivefuture_jax.data.paths import NavsimPaths
 from drivefuture_jax.scorer import model, targets, training
 from drivefuture_jax.training.state import TrainState
 

@@ -12,7 +12,7 @@ import jax
 import numpy as np
 import pytest
 
-from drivefuture_jax.data.navsim import NavsimPaths
+from drivefuture_jax.data.paths import NavsimPaths
 from drivefuture_jax.data.stats import NAVTRAIN_STATS, trajectory_stats
 from tests.conftest import ROOT, TINY_CONFIG
 

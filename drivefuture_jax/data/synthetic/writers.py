@@ -17,7 +17,7 @@ import numpy as np
 import shapely
 from pyogrio.raw import write as ogr_write
 
-from drivefuture_jax.data.navsim import numpy1_pickle
+from drivefuture_jax.data.pickles import numpy1_pickle
 from drivefuture_jax.data.synthetic import geometry as geo
 from drivefuture_jax.data.synthetic.render import CAMERA_NAMES, Camera
 from drivefuture_jax.data.synthetic.world import RED, World
@@ -263,7 +263,7 @@ def openscene_frame(
 
 
 def write_pickle(path: Path, obj) -> None:
-  """Pickles `obj` to `path` so that numpy 1 and 2 read it (`navsim.numpy1_pickle`).
+  """Pickles `obj` to `path` so that numpy 1 and 2 read it (`pickles.numpy1_pickle`).
 
   Written atomically: a partial file never has the final name.
   """

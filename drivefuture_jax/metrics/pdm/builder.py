@@ -15,7 +15,14 @@ import dataclasses
 import numpy as np
 
 from drivefuture_jax.geometry import box_corners, global_to_local, normalize_angle, principal_value
-from drivefuture_jax.metrics.pdm import geometry, metric_cache, pdm_closed, reactive, simulation
+from drivefuture_jax.metrics.pdm import (
+  geometry,
+  metric_cache,
+  pdm_closed,
+  reactive,
+  scorer,
+  simulation,
+)
 from drivefuture_jax.metrics.pdm.metric_cache import (
   DRIVABLE_KINDS,
   OBJECT_CLASSES,
@@ -23,6 +30,7 @@ from drivefuture_jax.metrics.pdm.metric_cache import (
   SCENE_SYNTHETIC,
   MetricCache,
 )
+from drivefuture_jax.metrics.pdm.submetrics import ego_coords
 
 
 @dataclasses.dataclass(frozen=True)
@@ -273,8 +281,6 @@ def build_metric_cache(
   present0 = np.isin(ids, np.asarray(frames[0].track_ids, dtype=str)) if frames else valid[0]
   overlap0 = np.zeros_like(present0)
   if boxes.shape[1]:
-    from drivefuture_jax.metrics.pdm.submetrics import ego_coords
-
     ego_box = ego_coords(ego_state[None])[0, :4]
     overlap0 = geometry.boxes_intersect(ego_box[None], box_corners(*boxes[0].T)) & valid[0]
   # v2's log-replay traffic drops agents that overlap the ego at t = 0; v1.1 scores against the
@@ -416,8 +422,6 @@ def _select_pdm_closed(cache: MetricCache, proposals: np.ndarray) -> int:
   `pdm_closed_observation`) with a default-config scorer: no human filter, HC = 1, EP
   normalised over the proposals, EC left out.
   """
-  from drivefuture_jax.metrics.pdm import scorer
-
   ref = proposals[:, :41]
   states = simulation.simulate(ref, np.broadcast_to(cache.ego_state, (len(ref), 11)))
   cfg = scorer.ScorerConfig(version=cache.version, human_filter="off")

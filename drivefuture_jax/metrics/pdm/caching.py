@@ -18,8 +18,9 @@ import zipfile
 from collections.abc import Iterable
 from pathlib import Path
 
+from drivefuture_jax.data.errors import NavsimDataError
 from drivefuture_jax.data.maps import get_map
-from drivefuture_jax.data.navsim import NavsimDataError, NavsimPaths
+from drivefuture_jax.data.paths import NavsimPaths
 from drivefuture_jax.data.scenes import (
   SceneFilter,
   SceneLoader,

@@ -73,11 +73,13 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
+import shapely
 from jax import lax
 
 from drivefuture_jax.geometry import box_corners, principal_value
 from drivefuture_jax.metrics.pdm import geometry
 from drivefuture_jax.metrics.pdm.simulation import PACIFICA
+from drivefuture_jax.metrics.pdm.submetrics import ego_coords
 
 MODE_REPLAY = 0  # not a vehicle: log replay
 MODE_IDM = 1  # vehicle on a baseline path
@@ -218,10 +220,6 @@ def idm_arrays(
     idm_path_length (A,), idm_progress (A,), idm_speed (A,), idm_target_velocity (A,),
     idm_box (A, 5) snapped boxes, idm_parked (A,) bool (replayed standing when not simulated).
   """
-  import shapely
-
-  from drivefuture_jax.metrics.pdm.submetrics import ego_coords
-
   a = boxes0.shape[0]
   mode = np.where(is_vehicle, MODE_OFF_PATH, MODE_REPLAY).astype(np.int8)
   path_list = [None] * a

@@ -17,8 +17,8 @@ import dataclasses
 import numpy as np
 import shapely
 
+from drivefuture_jax.data.errors import RouteError
 from drivefuture_jax.data.maps import NuplanMap
-from drivefuture_jax.data.navsim import RouteError
 from drivefuture_jax.geometry import (
   along_heading,
   box_corners,

@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from drivefuture_jax import geometry
-from drivefuture_jax.data.navsim import NavsimPaths
+from drivefuture_jax.data.paths import NavsimPaths
 from drivefuture_jax.data.splits import Split, resolve_split
 from drivefuture_jax.metrics import submission
 from drivefuture_jax.metrics.pdm import aggregate, caching, scorer, submetrics
