@@ -31,7 +31,7 @@ from pathlib import Path
 
 from drivefuture_jax.data.errors import NavsimDataError
 from drivefuture_jax.data.paths import NavsimPaths
-from drivefuture_jax.metrics.pdm.caching import default_workers
+from drivefuture_jax.metrics.pdm.split_caches import default_workers
 from drivefuture_jax.metrics.pdm.split_scoring import (
   METRICS,
   coverage_warnings,

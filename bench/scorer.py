@@ -51,9 +51,20 @@ def _agents(rng):
   return out
 
 
+def _cache_builder():
+  """The module that builds one scene's metric cache, by its name in the imported revision."""
+  try:
+    from drivefuture_jax.metrics.pdm import cache_builder
+  except ImportError:  # revisions before the rename (the --reference baseline is one)
+    from drivefuture_jax.metrics.pdm import builder as cache_builder
+  return cache_builder
+
+
 def measure(repeats: int) -> tuple[float, float]:
   """(ms per 100 proposals, ms per scene cache) of the importable `drivefuture_jax`."""
-  from drivefuture_jax.metrics.pdm import builder, scorer, toy_scene
+  from drivefuture_jax.metrics.pdm import scorer, toy_scene
+
+  cache_builder = _cache_builder()
 
   rng = np.random.default_rng(0)
   inputs = [
@@ -62,9 +73,9 @@ def measure(repeats: int) -> tuple[float, float]:
     )
     for i in range(repeats)
   ]
-  builder.build_metric_cache(inputs[0])  # warm-up
+  cache_builder.build_metric_cache(inputs[0])  # warm-up
   t0 = time.perf_counter()
-  caches = [builder.build_metric_cache(x) for x in inputs]
+  caches = [cache_builder.build_metric_cache(x) for x in inputs]
   build_ms = (time.perf_counter() - t0) / len(inputs) * 1e3
   t = np.arange(1, 9) * 0.5
   speeds = rng.uniform(0, 14, 100)
@@ -85,11 +96,13 @@ def measure_reactive(repeats: int) -> dict[str, float]:
   Keys: proposals (100 rollouts at once), rollout (one rollout, the common case in evaluation),
   first_proposals and first_rollout (the same per call over the first pass, which compiles).
   """
-  from drivefuture_jax.metrics.pdm import builder, reactive, scorer, toy_scene
+  from drivefuture_jax.metrics.pdm import reactive, scorer, toy_scene
+
+  cache_builder = _cache_builder()
 
   rng = np.random.default_rng(1)
   caches = [
-    builder.build_metric_cache(
+    cache_builder.build_metric_cache(
       toy_scene.straight_road_inputs(agents=_agents(rng), token=f"{i:016x}")
     )
     for i in range(repeats)

@@ -52,7 +52,7 @@ def measure(vocab_size: int, scenes: int, workers: int, chunk: int, root: Path) 
   from drivefuture_jax.data.paths import NavsimPaths
   from drivefuture_jax.data.splits import resolve_split
   from drivefuture_jax.data.synthetic import generate
-  from drivefuture_jax.metrics.pdm import caching
+  from drivefuture_jax.metrics.pdm import split_caches
   from drivefuture_jax.scorer import targets
 
   logs = max(2, -(-scenes // 12) + 1)
@@ -66,7 +66,7 @@ def measure(vocab_size: int, scenes: int, workers: int, chunk: int, root: Path) 
   split = resolve_split("synthetic_train", paths)
   loader = split.scene_loader(paths, sensors=False)
   tokens = loader.tokens[:scenes]
-  caching.build_metric_caches(
+  split_caches.build_metric_caches(
     loader, version="v2", paths=paths, tokens=tokens, workers=workers, progress=False
   )
   vocab = arc_vocabulary(vocab_size)

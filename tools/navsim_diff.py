@@ -386,7 +386,7 @@ def ours(world: Path, split: str, version: str, human_filter: str, traffic: str,
   """Scores every set with our scorer; returns {set: {token: row}} and our PDM-Closed poses."""
   from drivefuture_jax.data.paths import NavsimPaths
   from drivefuture_jax.data.splits import resolve_split
-  from drivefuture_jax.metrics.pdm import caching
+  from drivefuture_jax.metrics.pdm import split_caches
   from drivefuture_jax.metrics.pdm.split_scoring import load_predictions, score_predictions
 
   paths = NavsimPaths(
@@ -397,7 +397,7 @@ def ours(world: Path, split: str, version: str, human_filter: str, traffic: str,
   resolved = resolve_split(world / "openscene" / "splits" / f"{split}.yaml", paths)
   results = {}
   t0 = time.perf_counter()
-  built = caching.build_metric_caches(
+  built = split_caches.build_metric_caches(
     resolved.scene_loader(paths, sensors=False), version=version, paths=paths, force=True,
     progress=False,
   )  # fmt: skip

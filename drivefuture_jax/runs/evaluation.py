@@ -36,7 +36,7 @@ from drivefuture_jax.data import pipeline
 from drivefuture_jax.data.paths import NavsimPaths
 from drivefuture_jax.data.splits import resolve_split
 from drivefuture_jax.diffusion.sampler import make_sample_fn
-from drivefuture_jax.metrics.pdm import caching, scorer
+from drivefuture_jax.metrics.pdm import scorer, split_caches
 from drivefuture_jax.metrics.pdm.split_scoring import METRICS, score_predictions
 from drivefuture_jax.metrics.submission import write_submission
 from drivefuture_jax.models.trajectory_tokenizer import kinematic_rollout
@@ -397,7 +397,7 @@ def proposal_scores(split, planned, *, metric: str, tokens) -> dict[str, np.ndar
   resolved = resolve_split(split, paths) if isinstance(split, str | os.PathLike) else split
   loader = resolved.scene_loader(paths, sensors=False)
   tokens = [str(t) for t in tokens]
-  report = caching.build_metric_caches(
+  report = split_caches.build_metric_caches(
     loader, version=version, paths=paths, tokens=tokens, progress=False
   )
   index = {t: i for i, t in enumerate(planned["tokens"].tolist())}

@@ -47,7 +47,7 @@ from drivefuture_jax.diffusion.sampler import (
   stepper_from_name,
 )
 from drivefuture_jax.diffusion.schedules import DDPMSchedule
-from drivefuture_jax.metrics.pdm import caching, scorer
+from drivefuture_jax.metrics.pdm import scorer, split_caches
 from drivefuture_jax.models.trajectory_tokenizer import kinematic_rollout
 from drivefuture_jax.runs import build, restore
 from drivefuture_jax.runs.configs import config_file, load_config
@@ -511,7 +511,7 @@ def metric_caches(loader, tokens: Sequence[str], *, version: str = "v2", paths=N
     ValueError: a token's cache cannot be built (the reason is named).
   """
 
-  report = caching.build_metric_caches(
+  report = split_caches.build_metric_caches(
     loader, version=version, paths=paths, tokens=list(tokens), progress=False
   )
   if report.failed:

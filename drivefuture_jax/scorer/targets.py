@@ -52,8 +52,8 @@ import numpy as np
 from drivefuture_jax.data.errors import NavsimDataError
 from drivefuture_jax.data.paths import NavsimPaths
 from drivefuture_jax.data.splits import Split, resolve_split
-from drivefuture_jax.metrics.pdm import caching
 from drivefuture_jax.metrics.pdm import scorer as pdm_scorer
+from drivefuture_jax.metrics.pdm import split_caches
 from drivefuture_jax.metrics.pdm.metric_cache import load_metric_cache
 from drivefuture_jax.progress import progress_bar
 from drivefuture_jax.scorer import METRICS, THREE_VALUED
@@ -352,7 +352,7 @@ def build_targets(
   _write_meta(targets_dir, vocabulary, settings)
   loader = split.scene_loader(paths, sensors=False)
   tokens = list(loader.tokens if tokens is None else tokens)
-  caches = caching.build_metric_caches(
+  caches = split_caches.build_metric_caches(
     loader,
     version=settings.scorer.version,
     paths=paths,
@@ -417,7 +417,7 @@ def main(argv: Sequence[str] | None = None) -> int:
   parser.add_argument(
     "--out", type=Path, default=None, help="targets folder (default: beside the feature caches)"
   )
-  parser.add_argument("--workers", type=int, default=caching.default_workers())
+  parser.add_argument("--workers", type=int, default=split_caches.default_workers())
   parser.add_argument("--chunk", type=int, default=TargetSettings.chunk)
   parser.add_argument("--max-scenes", type=int, default=None)
   args = parser.parse_args(argv)

@@ -12,7 +12,7 @@ import shapely
 
 from drivefuture_jax.geometry import nuplan_box_corners
 from drivefuture_jax.metrics.pdm import (
-  builder,
+  cache_builder,
   geometry,
   pdm_closed,
   reactive,
@@ -117,7 +117,7 @@ def test_lead_search_projections_equal_full_paths(red_light):
   ]
   kwargs = dict(red_light_x=(60.0, 65.0), intersection_x=(60.0, 80.0)) if red_light else {}
   inputs = toy_scene.straight_road_inputs(agents=agents, **kwargs)
-  cache = builder.build_metric_cache(inputs)
+  cache = cache_builder.build_metric_cache(inputs)
   boxes, vel = cache.agent_boxes[0], cache.agent_velocity[0]
   present = np.ones(len(boxes), dtype=bool)
   red = [(i, p.polygon) for i, p in enumerate(inputs.map_polygons) if p.kind == "lane_connector"]

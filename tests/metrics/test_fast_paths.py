@@ -13,7 +13,7 @@ import pytest
 
 from drivefuture_jax.geometry import box_corners, local_to_global, normalize_angle, principal_value
 from drivefuture_jax.metrics.pdm import (
-  builder,
+  cache_builder,
   geometry,
   scorer,
   simulation,
@@ -313,7 +313,7 @@ def _random_scene(rng, num_agents=12):
     intersection_x=(45.0, 70.0),
     speed=float(rng.uniform(2, 12)),
   )
-  return builder.build_metric_cache(inputs, radius=70.0)
+  return cache_builder.build_metric_cache(inputs, radius=70.0)
 
 
 def _random_proposals(rng, p):
@@ -453,7 +453,7 @@ def test_scores_match_reference_pipeline(version, monkeypatch):
       agents=[dict(x=30.0, y=0.0, track_id="a"), dict(x=15.0, y=3.5, vx=-8.0, track_id="b")],
       red_light_x=(40.0, 45.0),
     )
-    caches = [builder.build_metric_cache(inputs, version="v1", radius=70.0)]
+    caches = [cache_builder.build_metric_cache(inputs, version="v1", radius=70.0)]
   poses = [_random_proposals(rng, 60) for _ in caches]
   cfg = scorer.ScorerConfig(version=version)
   got = scorer.score_batch(caches, poses, config=cfg)
@@ -491,7 +491,7 @@ def test_cache_build_matches_reference_simulation(monkeypatch):
     ],
     red_light_x=(60.0, 65.0),
   )
-  got = builder.build_metric_cache(inputs, radius=70.0)
+  got = cache_builder.build_metric_cache(inputs, radius=70.0)
   monkeypatch.setattr(simulation, "simulate", lambda ref, init, **kw: ref_simulate(ref, init))
-  expect = builder.build_metric_cache(inputs, radius=70.0)
+  expect = cache_builder.build_metric_cache(inputs, radius=70.0)
   np.testing.assert_array_equal(got.pdm_closed_poses, expect.pdm_closed_poses)

@@ -18,7 +18,7 @@ import pytest
 
 from drivefuture_jax.data.paths import NavsimPaths
 from drivefuture_jax.data.splits import resolve_split
-from drivefuture_jax.metrics.pdm import caching, metric_cache, simulation
+from drivefuture_jax.metrics.pdm import metric_cache, simulation, split_caches
 from drivefuture_jax.metrics.pdm.split_scoring import COLUMNS, load_predictions, score_predictions
 
 pytestmark = pytest.mark.slow
@@ -62,7 +62,7 @@ def scored(tmp_path_factory):
         traffic="reactive_idm" if cfg["traffic"] == "reactive" else "log_replay",
       )
       sets[set_file.stem] = _rows(folder / "scores.csv")
-    out[name] = (cfg, sets, caching.cache_root(paths, cfg["version"]))
+    out[name] = (cfg, sets, split_caches.cache_root(paths, cfg["version"]))
   return out
 
 

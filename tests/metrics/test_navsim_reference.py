@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 from shapely.geometry import box
 
-from drivefuture_jax.metrics.pdm import builder, scorer, simulation, toy_scene
-from drivefuture_jax.metrics.pdm.builder import MapPolygon
+from drivefuture_jax.metrics.pdm import cache_builder, scorer, simulation, toy_scene
+from drivefuture_jax.metrics.pdm.cache_builder import MapPolygon
 from tests.metrics import navsim_reference as ref
 
 DISCRETE = (
@@ -92,7 +92,7 @@ def _cache(name: str, version: str):
     inputs = _with_roadblock_connector(inputs)
   if name == "crossing_first_seen_standing":
     inputs = _standing_when_first_seen(inputs)
-  return builder.build_metric_cache(inputs, version=version, radius=70.0)
+  return cache_builder.build_metric_cache(inputs, version=version, radius=70.0)
 
 
 def _arc(v: float, yaw_rate: float) -> np.ndarray:
@@ -165,7 +165,7 @@ def test_navsim_sample_times_match_reference(version):
   inputs = toy_scene.straight_road_inputs(
     **SCENES["behind_and_slow_ahead"], timestamp_us=LOG_TIMESTAMP_US
   )
-  c = builder.build_metric_cache(inputs, version=version, radius=70.0)
+  c = cache_builder.build_metric_cache(inputs, version=version, radius=70.0)
   poses = proposals(seed=3)
   times = simulation.navsim_sample_times_us(LOG_TIMESTAMP_US, LOG_TIMESTAMP_US + 4_000_000)
   assert (times - LOG_TIMESTAMP_US != np.arange(41) * 100_000).any()  # the scene tests offsets
@@ -486,7 +486,7 @@ BOUNDARY_SCENES = {
 
 @functools.cache
 def _boundary_cache(name: str, version: str):
-  return builder.build_metric_cache(BOUNDARY_SCENES[name][0](), version=version, radius=70.0)
+  return cache_builder.build_metric_cache(BOUNDARY_SCENES[name][0](), version=version, radius=70.0)
 
 
 @pytest.mark.parametrize(

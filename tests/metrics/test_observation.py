@@ -10,8 +10,8 @@ import dataclasses
 import numpy as np
 import pytest
 
-from drivefuture_jax.metrics.pdm import builder, toy_scene
-from drivefuture_jax.metrics.pdm.builder import AgentFrame
+from drivefuture_jax.metrics.pdm import cache_builder, toy_scene
+from drivefuture_jax.metrics.pdm.cache_builder import AgentFrame
 
 
 def _frames(tracks: dict, num_frames: int) -> list[AgentFrame]:
@@ -42,7 +42,7 @@ def test_gaps_are_interpolated_and_float_boundaries_follow_navsim():
     },
     num_frames=9,
   )
-  boxes, vel, valid, _, ids = builder.interpolate_agents(frames, 41)
+  boxes, vel, valid, _, ids = cache_builder.interpolate_agents(frames, 41)
   gap, to1, wrap = (list(ids).index(k) for k in ("gap", "to1", "wrap"))
   assert valid[:16, gap].all() and not valid[16:, gap].any()
   np.testing.assert_allclose(boxes[12, gap, 0], 2.4)  # between 1.0 m at 0.5 s and 3.0 m at 1.5 s
@@ -58,7 +58,7 @@ def test_interpolation_of_all_tracks_at_once_is_numpys_bit_for_bit():
     xp = np.sort(rng.choice(np.arange(0, 5, 0.5), rng.integers(2, 8), replace=False))
     x = np.concatenate([np.arange(0, 5, 0.1), xp, [-1.0, 9.0]])
     fp = rng.normal(size=(len(xp), 4, 3)) * rng.choice([1e-3, 1.0, 1e5])
-    got = builder.interp_columns(x, xp, fp)
+    got = cache_builder.interp_columns(x, xp, fp)
     for a in range(4):
       for c in range(3):
         np.testing.assert_array_equal(got[:, a, c], np.interp(x, xp, fp[:, a, c]))
@@ -68,7 +68,7 @@ def test_interpolation_of_all_tracks_at_once_is_numpys_bit_for_bit():
 def test_a_track_seen_once_is_repeated_at_every_step(name):
   # Seen only at 2.0 s, with a logged speed: NAVSIM repeats that object from t = 0 on.
   frames = _frames({"once": (name, {4: (20.0, 1.0, 0.2, 3.0)})}, num_frames=11)
-  boxes, vel, valid, _, _ = builder.interpolate_agents(frames, 41)
+  boxes, vel, valid, _, _ = cache_builder.interpolate_agents(frames, 41)
   assert valid[:, 0].all()
   np.testing.assert_allclose(boxes[:, 0], np.tile([20.0, 1.0, 0.2, 4.0, 2.0], (41, 1)))
   np.testing.assert_allclose(vel[:, 0, 0], 3.0 if name == "vehicle" else 0.0)
@@ -80,9 +80,9 @@ def test_frames_beyond_the_horizon_are_not_read():
   frames = _frames(
     {"late": ("vehicle", {8: (10.0, 0, 0, 2.0), 9: (11.0, 0, 0, 2.0)})}, num_frames=11
   )
-  _, _, valid, _, _ = builder.interpolate_agents(frames, 41)
+  _, _, valid, _, _ = cache_builder.interpolate_agents(frames, 41)
   assert valid[:, 0].all()
-  _, _, valid, _, _ = builder.interpolate_agents(frames, 51)
+  _, _, valid, _, _ = cache_builder.interpolate_agents(frames, 51)
   assert not valid[:40, 0].any() and valid[40:46, 0].all() and not valid[46:, 0].any()
 
 
@@ -90,8 +90,8 @@ def test_agents_overlapping_the_ego_at_t0_are_dropped_in_v2_only():
   inputs = toy_scene.straight_road_inputs(
     agents=[dict(x=1.0, y=0.5, track_id="overlap", name="vehicle")]
   )
-  v1 = builder.build_metric_cache(inputs, version="v1", radius=70.0)
-  v2 = builder.build_metric_cache(inputs, version="v2", radius=70.0)
+  v1 = cache_builder.build_metric_cache(inputs, version="v1", radius=70.0)
+  v2 = cache_builder.build_metric_cache(inputs, version="v2", radius=70.0)
   assert v1.agent_valid[:, 0].all() and not v2.agent_valid[:, 0].any()
   assert v1.agent_valid_raw[:, 0].all() and v2.agent_valid_raw[:, 0].all()
 
@@ -104,8 +104,8 @@ def test_pdm_closed_and_reactive_traffic_start_from_the_current_frame():
   frames = list(base.agents)
   frames[base.current + 6] = late.agents[base.current + 6]  # seen at 3 s only
   inputs = dataclasses.replace(base, agents=frames)
-  cache = builder.build_metric_cache(inputs, version="v2", radius=70.0)
-  clean = builder.build_metric_cache(base, version="v2", radius=70.0)
+  cache = cache_builder.build_metric_cache(inputs, version="v2", radius=70.0)
+  clean = cache_builder.build_metric_cache(base, version="v2", radius=70.0)
   assert cache.agent_valid[:, 0].all()
   np.testing.assert_allclose(cache.pdm_closed_poses, clean.pdm_closed_poses)
   assert cache.idm_mode[0] != 1  # not snapped as an IDM vehicle

@@ -15,7 +15,7 @@ from drivefuture_jax.data.maps import get_map
 from drivefuture_jax.data.paths import NavsimPaths
 from drivefuture_jax.data.splits import resolve_split
 from drivefuture_jax.geometry import with_vertex_headings
-from drivefuture_jax.metrics.pdm import builder, pdm_closed, scene_inputs, toy_scene
+from drivefuture_jax.metrics.pdm import cache_builder, pdm_closed, scene_inputs, toy_scene
 from drivefuture_jax.metrics.pdm.simulation import PACIFICA
 
 from . import navsim_reference as ref
@@ -146,7 +146,7 @@ def test_metric_cache_holds_the_extended_trajectory(version):
   inputs = toy_scene.straight_road_inputs(
     agents=[dict(x=40.0, y=0.0, vx=5.0, track_id="lead")], red_light_x=(90.0, 95.0)
   )
-  cache = builder.build_metric_cache(inputs, version=version, radius=70.0)
+  cache = cache_builder.build_metric_cache(inputs, version=version, radius=70.0)
   assert cache.pdm_closed_poses.shape == (CONFIG.trajectory_poses + 1, 3)
   assert np.all(np.diff(cache.pdm_closed_poses[:, 0]) >= -1e-9)
 
@@ -176,7 +176,7 @@ def _toy_scenes():
 @pytest.mark.parametrize("version", ["v2", "v1"])
 def test_builder_pdm_closed_equals_reference_on_toy_scenes(version):
   for inputs in _toy_scenes():
-    cache = builder.build_metric_cache(inputs, version=version, radius=70.0)
+    cache = cache_builder.build_metric_cache(inputs, version=version, radius=70.0)
     expect = ref.pdm_closed_trajectory(inputs, cache)
     np.testing.assert_allclose(cache.pdm_closed_poses, expect, atol=1e-9, rtol=0)
 
@@ -192,7 +192,7 @@ def test_builder_pdm_closed_equals_reference_on_the_synthetic_world():
     inputs = scene_inputs.scene_inputs(
       scene, get_map(scene.metadata.map_name, paths.nuplan_maps_root)
     )
-    cache = builder.build_metric_cache(inputs, version="v2")
+    cache = cache_builder.build_metric_cache(inputs, version="v2")
     expect = ref.pdm_closed_trajectory(inputs, cache)
     np.testing.assert_allclose(cache.pdm_closed_poses, expect, atol=1e-9, rtol=0, err_msg=token)
 

@@ -12,7 +12,7 @@ from drivefuture_jax.data.splits import resolve_split
 from drivefuture_jax.data.synthetic import generate
 from drivefuture_jax.geometry import box_corners
 from drivefuture_jax.metrics.pdm import (
-  builder,
+  cache_builder,
   geometry,
   reactive,
   scorer,
@@ -32,7 +32,7 @@ REACTIVE = scorer.ScorerConfig(traffic="reactive_idm")
 
 def _cache(agents):
   inputs = toy_scene.straight_road_inputs(agents=agents)
-  return builder.build_metric_cache(inputs, radius=70.0)
+  return cache_builder.build_metric_cache(inputs, radius=70.0)
 
 
 def _stop_poses():

@@ -9,7 +9,7 @@ import functools
 import numpy as np
 import pytest
 
-from drivefuture_jax.metrics.pdm import builder, scorer, toy_scene
+from drivefuture_jax.metrics.pdm import cache_builder, scorer, toy_scene
 from drivefuture_jax.metrics.pdm.toy_scene import constant_velocity_poses as cv
 
 
@@ -19,7 +19,7 @@ def _cache(agents=(), intersection_x=None, red_light_x=None, version="v2", speed
   inputs = toy_scene.straight_road_inputs(
     agents=agents, intersection_x=intersection_x, red_light_x=red_light_x, speed=speed
   )
-  return builder.build_metric_cache(inputs, version=version, radius=70.0)
+  return cache_builder.build_metric_cache(inputs, version=version, radius=70.0)
 
 
 def _agent(**kw):

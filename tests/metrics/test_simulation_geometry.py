@@ -8,7 +8,7 @@ from shapely.geometry import Point, Polygon
 from drivefuture_jax.geometry import box_corners
 from drivefuture_jax.metrics import submission
 from drivefuture_jax.metrics.pdm import (
-  builder,
+  cache_builder,
   geometry,
   metric_cache,
   scorer,
@@ -79,7 +79,7 @@ def test_raster_point_in_polygon_matches_shapely():
   rad = rng.uniform(3, 10, 12)
   star = Polygon(np.stack([rad * np.cos(ang), rad * np.sin(ang)], -1))
   hole = Polygon([(20, 0), (30, 0), (30, 10), (20, 10)], [[(23, 3), (27, 3), (27, 7), (23, 7)]])
-  rings = [builder._shapely_rings(p) for p in (star, hole)]
+  rings = [cache_builder._shapely_rings(p) for p in (star, hole)]
   edges, bbox = geometry.pad_polygons(rings)
   raster = geometry.rasterize_polygons(
     edges, bbox, origin=np.array([-15.0, -15.0]), size=(60, 100), resolution=0.5
@@ -101,7 +101,7 @@ def test_boxes_intersect_matches_shapely():
 
 
 def test_cache_save_load_roundtrip(tmp_path):
-  cache = builder.build_metric_cache(
+  cache = cache_builder.build_metric_cache(
     toy_scene.straight_road_inputs(red_light_x=(20.0, 25.0)), radius=60.0
   )
   path = tmp_path / "toy_log" / f"{cache.token}.npz"

@@ -18,10 +18,10 @@ from drivefuture_jax.data.synthetic import generate
 from drivefuture_jax.metrics import submission
 from drivefuture_jax.metrics.pdm import (
   aggregate,
-  builder,
-  caching,
+  cache_builder,
   route,
   scene_inputs,
+  split_caches,
   split_scoring,
 )
 from drivefuture_jax.metrics.pdm import scorer as pdm_scorer
@@ -122,12 +122,12 @@ def test_constant_velocity_scores_lower(world, test_split, human_scores, tmp_pat
 def test_metric_cache_reused_and_route_centerline(world, test_split):
   _, paths = world
   _, loader = test_split
-  report = caching.build_metric_caches(loader, version="v2", paths=paths, progress=False)
+  report = split_caches.build_metric_caches(loader, version="v2", paths=paths, progress=False)
   assert report.built == 0 and report.reused == len(loader.tokens) and not report.failed
   token = loader.tokens[0]
   cache = report.load(token)
   assert cache.version == "v2" and cache.num_steps == 41
-  assert report.files[token] == caching.cache_file(report.root, cache.log_name, token)
+  assert report.files[token] == split_caches.cache_file(report.root, cache.log_name, token)
   # The centerline passes under the ego and along the logged future.
   from drivefuture_jax.geometry import local_to_global
   from drivefuture_jax.metrics.pdm import geometry
@@ -145,7 +145,7 @@ def test_metric_cache_of_an_older_format_is_refused_and_rebuilt(world, test_spli
   _, paths = world
   _, loader = test_split
   token = loader.tokens[0]
-  report = caching.build_metric_caches(loader, version="v2", paths=paths, progress=False)
+  report = split_caches.build_metric_caches(loader, version="v2", paths=paths, progress=False)
   path = report.files[token]
   # The same cache without its format stamp, as caches of format 1 were written.
   with np.load(path) as data:
@@ -154,7 +154,7 @@ def test_metric_cache_of_an_older_format_is_refused_and_rebuilt(world, test_spli
   assert metric_cache.cache_format(path) == 1
   with pytest.raises(ValueError, match=f"{token}.npz: metric cache of format 1.*rebuild"):
     metric_cache.load_metric_cache(path)
-  again = caching.build_metric_caches(loader, version="v2", paths=paths, progress=False)
+  again = split_caches.build_metric_caches(loader, version="v2", paths=paths, progress=False)
   assert (again.stale, again.built, again.reused) == (1, 1, len(loader.tokens) - 1)
   assert metric_cache.cache_format(path) == metric_cache.CACHE_FORMAT
   assert again.load(token).token == token
@@ -184,7 +184,7 @@ def test_scene_inputs_feed_the_builder(world, test_split):
   kinds = {p.kind for p in inputs.map_polygons}
   assert {"roadblock", "lane", "lane_connector"} <= kinds
   assert "roadblock_connector" not in kinds  # not part of NAVSIM's PDM drivable map
-  cache = builder.build_metric_cache(inputs, version="v1")
+  cache = cache_builder.build_metric_cache(inputs, version="v1")
   assert cache.num_steps == 51 and cache.lane_on_route.any()
   np.testing.assert_allclose(cache.human_future, scene.future_trajectory(8), atol=1e-9)
 
@@ -468,7 +468,7 @@ def test_two_stage_split_end_to_end(world, tmp_path):
 def test_pre_fix_filter_and_given_ec_change_only_what_they_should(world, test_split):
   _, paths = world
   _, loader = test_split
-  report = caching.build_metric_caches(loader, version="v2", paths=paths, progress=False)
+  report = split_caches.build_metric_caches(loader, version="v2", paths=paths, progress=False)
   cache = report.load(loader.tokens[2])
   poses = _predictions(loader)[loader.tokens[2]]
   base = pdm_scorer.score(cache, poses)

@@ -5,8 +5,8 @@ import pytest
 
 from drivefuture_jax.data.paths import NavsimPaths
 from drivefuture_jax.data.splits import resolve_split
-from drivefuture_jax.metrics.pdm import caching
 from drivefuture_jax.metrics.pdm import scorer as pdm_scorer
+from drivefuture_jax.metrics.pdm import split_caches
 from drivefuture_jax.scorer import METRICS, targets
 from drivefuture_jax.scorer.select import interpolate_to_10hz
 from drivefuture_jax.scorer.vocab import Vocabulary
@@ -53,7 +53,7 @@ def test_targets_equal_the_pdm_scorer_and_resume(world_paths, tmp_path):
     progress=False,
   )
   assert (report.built, report.reused, report.failed) == (2, 0, {})
-  caches = caching.build_metric_caches(
+  caches = split_caches.build_metric_caches(
     split.scene_loader(world_paths, sensors=False),
     version="v2",
     paths=world_paths,

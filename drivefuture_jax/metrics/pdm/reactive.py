@@ -211,7 +211,7 @@ def idm_arrays(
     boxes0: (A, 5) boxes at t = 0; velocity0: (A, 2); present0: (A,) present at t = 0.
     is_vehicle: (A,) vehicle class.
     ego_state: (11,) initial ego state (its true footprint blocks overlapping vehicles).
-    lanes: `builder.MapPolygon`s of kind "lane" / "lane_connector".
+    lanes: `cache_builder.MapPolygon`s of kind "lane" / "lane_connector".
     intersections: shapely polygons of the intersections.
     lane_paths: lane id -> (M, 3) baseline path; speed_limits: lane id -> m/s or None.
 

@@ -17,7 +17,7 @@ from drivefuture_jax import geometry
 from drivefuture_jax.data.maps import NuplanMap
 from drivefuture_jax.data.scenes import Scene
 from drivefuture_jax.metrics.pdm import route
-from drivefuture_jax.metrics.pdm.builder import AgentFrame, MapPolygon, SceneInputs
+from drivefuture_jax.metrics.pdm.cache_builder import AgentFrame, MapPolygon, SceneInputs
 from drivefuture_jax.metrics.pdm.metric_cache import SCENE_ORIGINAL, SCENE_SYNTHETIC
 from drivefuture_jax.metrics.pdm.simulation import PACIFICA
 

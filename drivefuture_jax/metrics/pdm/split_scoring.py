@@ -35,7 +35,7 @@ from drivefuture_jax import geometry
 from drivefuture_jax.data.paths import NavsimPaths
 from drivefuture_jax.data.splits import Split, resolve_split
 from drivefuture_jax.metrics import submission
-from drivefuture_jax.metrics.pdm import aggregate, caching, scorer, submetrics
+from drivefuture_jax.metrics.pdm import aggregate, scorer, split_caches, submetrics
 from drivefuture_jax.metrics.pdm.metric_cache import SCENE_ORIGINAL, MetricCache
 from drivefuture_jax.progress import progress_bar
 
@@ -413,7 +413,7 @@ def score_predictions(
         for now, prev in g.synthetic_pairs:
           partner[now], partner[prev] = prev, now
       need = sorted({*need, *(partner[t] for t in need if t in partner and partner[t] in preds)})
-    report = caching.build_metric_caches(
+    report = split_caches.build_metric_caches(
       loader, version=version, paths=paths, tokens=need, workers=workers, progress=progress
     )
     caches = {t: report.load(t) for t in report.files}

@@ -13,7 +13,7 @@ import types
 import numpy as np
 from shapely.geometry import box
 
-from drivefuture_jax.metrics.pdm.builder import AgentFrame, MapPolygon, SceneInputs
+from drivefuture_jax.metrics.pdm.cache_builder import AgentFrame, MapPolygon, SceneInputs
 from drivefuture_jax.metrics.pdm.reactive import MODE_IDM, _arc
 
 LANE_WIDTH = 3.5

@@ -28,7 +28,7 @@ from drivefuture_jax.data.scenes import (
   load_synthetic_scene,
   scene_from_window,
 )
-from drivefuture_jax.metrics.pdm import builder, scene_inputs
+from drivefuture_jax.metrics.pdm import cache_builder, scene_inputs
 from drivefuture_jax.metrics.pdm.metric_cache import (
   CACHE_FORMAT,
   MetricCache,
@@ -110,7 +110,7 @@ def build_one(task, maps_root: str, version: str, out_path: str) -> tuple[str, s
         "with --metric epdms or use a split with num_future_frames >= 10"
       )
     nuplan_map = get_map(scene.metadata.map_name, maps_root)
-    cache = builder.build_metric_cache(
+    cache = cache_builder.build_metric_cache(
       scene_inputs.scene_inputs(scene, nuplan_map), version=version
     )
     save_metric_cache(cache, out_path)
