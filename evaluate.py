@@ -117,6 +117,13 @@ def _config(args, overrides):
     return load_config(args.config, overrides)
   if args.workdir is not None or args.checkpoint is not None:
     config = load_run_config(resolve_checkpoint(args.workdir, args.checkpoint)[0])
+    # Sampler settings are inference-only: those added since the run was trained take their
+    # defaults, so that they can be set on an older run.
+    defaults = load_config(DEFAULT_CONFIG).sampler
+    with config.unlocked():
+      for key, value in defaults.items():
+        if key not in config.sampler:
+          config.sampler[key] = value
     for item in overrides:
       key, _, raw = item.partition("=")
       apply_override(config, key, raw)
@@ -143,17 +150,36 @@ def _score_file(args) -> dict:
   )
 
 
+def _scorer_of(args, config) -> tuple[Path | None, str | None]:
+  """(scorer run, candidates): --scorer, or `sampler.selection='scorer'` with
+  `sampler.scorer_run` (and `sampler.scorer_candidates`) in the config."""
+  s = config.sampler
+  if args.scorer is not None or s.get("selection", "medoid") != "scorer":
+    return args.scorer, args.scorer_candidates
+  if args.baseline:
+    raise ValueError(
+      "sampler.selection='scorer' selects among a model's proposals, not a baseline's"
+    )
+  if not s.get("scorer_run", ""):
+    raise ValueError(
+      "sampler.selection='scorer' needs the scorer: --config.sampler.scorer_run=RUN (a "
+      "`train.py --config configs/scorer_demo.py` run) or --scorer RUN"
+    )
+  return Path(s.scorer_run), args.scorer_candidates or (s.get("scorer_candidates", "") or None)
+
+
 def _run_planner(args, overrides) -> dict:
   config = _config(args, overrides)
+  scorer, candidates = _scorer_of(args, config)
   name = f"{pathlib.Path(str(args.split)).stem}_{args.metric}"
   output = args.output
   if output is None:
     if args.baseline:
       output = NavsimPaths.from_env().require_exp() / "evaluations" / args.baseline / name
     else:
-      if args.scorer is not None:
-        candidates = args.scorer_candidates or default_candidates(args.scorer)
-        name += f"_scorer_{args.scorer.resolve().name}_{candidates.replace('+', '_')}"
+      if scorer is not None:
+        chosen = candidates or default_candidates(scorer)
+        name += f"_scorer_{scorer.resolve().name}_{chosen.replace('+', '_')}"
       output = resolve_checkpoint(args.workdir, args.checkpoint)[0] / "eval" / name
   return evaluate_planner(
     config,
@@ -169,8 +195,8 @@ def _run_planner(args, overrides) -> dict:
     human_filter=args.human_filter,
     traffic=_traffic(args),
     progress=not args.no_progress,
-    scorer=args.scorer,
-    scorer_candidates=args.scorer_candidates,
+    scorer=scorer,
+    scorer_candidates=candidates,
   )
 
 

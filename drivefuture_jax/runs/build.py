@@ -95,9 +95,14 @@ def guidance_schedule(config: ml_collections.ConfigDict) -> PFGSchedule:
   return PFGSchedule(w_kin_max=s.w_kin_max, rho=s.rho, w_tw_max=s.w_tw_max, nu=s.nu)
 
 
+SELECTIONS = ("medoid", "scorer")
+
+
 def sampler_config(config: ml_collections.ConfigDict) -> SamplerConfig:
   """The sampler's settings from the `sampler` section."""
   s = config.sampler
+  if s.selection not in SELECTIONS:
+    raise ValueError(f"sampler.selection must be one of {SELECTIONS}, got {s.selection!r}")
   return SamplerConfig(
     num_proposals=int(s.num_proposals),
     num_steps=int(s.num_steps),
@@ -105,7 +110,9 @@ def sampler_config(config: ml_collections.ConfigDict) -> SamplerConfig:
     use_dspcfg=bool(s.use_dspcfg),
     use_kinematic_extrap=bool(s.use_kinematic_extrap),
     guidance=guidance_schedule(config),
-    selection=s.selection,
+    # The sampler itself selects the medoid; with selection="scorer" evaluation re-selects with
+    # the scorer run (`runs.evaluation.scorer_selection`).
+    selection="medoid",
   )
 
 

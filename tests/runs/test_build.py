@@ -66,3 +66,9 @@ def test_record_is_json_ready_and_settings_are_frozen():
   assert record["model"]["image_size"] == [32, 128]
   with pytest.raises(dataclasses.FrozenInstanceError):
     build.train_settings(config).epochs = 3
+
+
+def test_selection_is_medoid_in_the_sampler_and_checked():
+  assert build.sampler_config(tiny_config(["sampler.selection='scorer'"])).selection == "medoid"
+  with pytest.raises(ValueError, match="sampler.selection"):
+    build.sampler_config(tiny_config(["sampler.selection='best'"]))
