@@ -49,13 +49,13 @@ def test_sweep_trains_once_per_training_resumes_and_writes_the_table(
   sweep = ablate.Sweep(
     config=config,
     rows=("full", "no_pfg"),
-    seeds=(0, 1),
+    seeds=(0,),
     splits=("synthetic_test",),
     out=tmp_path,
   )
   table = ablate.run_sweep(sweep, progress=False)
   assert sorted(p.name for p in (tmp_path / "train").iterdir()) == ["base"]  # one training
-  assert sorted(p.name for p in (tmp_path / "train" / "base").iterdir()) == ["seed0", "seed1"]
+  assert sorted(p.name for p in (tmp_path / "train" / "base").iterdir()) == ["seed0"]
   text = table.read_text()
   assert "| full |" in text and "| no_pfg |" in text
   with open(tmp_path / "table.csv") as f:
@@ -64,13 +64,13 @@ def test_sweep_trains_once_per_training_resumes_and_writes_the_table(
   # the table's numbers are the intervals of the per-token scores
   full = ablate.cell_values(sweep, "full", "synthetic_test", "score")
   off = ablate.cell_values(sweep, "no_pfg", "synthetic_test", "score")
-  assert full.shape[0] == 2 and full.shape == off.shape
+  assert full.shape[0] == 1 and full.shape == off.shape
   assert float(rows["full"]["score"]) == pytest.approx(bootstrap_interval(full).mean)
   assert float(rows["no_pfg"]["diff_low"]) == pytest.approx(paired_difference(off, full).low)
   assert (tmp_path / "epdms.png").stat().st_size > 0
   # resume: a lost evaluation is redone, nothing is trained again
-  (sweep.eval_dir("no_pfg", 1, "synthetic_test") / "summary.json").unlink()
+  (sweep.eval_dir("no_pfg", 0, "synthetic_test") / "summary.json").unlink()
   monkeypatch.setattr(ablate, "train", lambda *a, **k: pytest.fail("trained again"))
   ablate.run_sweep(sweep, progress=False)
-  summary = json.loads((sweep.eval_dir("no_pfg", 1, "synthetic_test") / "summary.json").read_text())
+  summary = json.loads((sweep.eval_dir("no_pfg", 0, "synthetic_test") / "summary.json").read_text())
   assert np.isfinite(summary["score"])

@@ -2,17 +2,13 @@
 sampling under any schedule with one compiled sampler, checkpoint loading, PDM scores, settings.
 """
 
-import io
-
 import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 from flax import nnx
-from matplotlib.figure import Figure
 
-from drivefuture_jax.data.features import FeatureSettings
 from drivefuture_jax.data.maps import get_map
 from drivefuture_jax.diffusion.guidance import PFGSchedule, progress
 from drivefuture_jax.diffusion.sampler import (
@@ -31,33 +27,12 @@ from drivefuture_jax.training.checkpointing import (
 from drivefuture_jax.training.state import TrainState
 from drivefuture_jax.viz import plots
 from tests.conftest import random_batch, tiny_config
-from tests.data.conftest_features import make_world, world_paths
-
-SETTINGS = FeatureSettings(
-  image_size=(32, 128), bev_size=(16, 32), bev_pixel_size=2.0, num_agents=6, jpeg_quality=90
-)
+from tests.figures import line, render, viz_world
 
 
 @pytest.fixture(scope="module")
 def world(tmp_path_factory):
-  root = make_world(tmp_path_factory, "viz_world", seed=5)
-  paths = world_paths(root)
-  _, loader = explore.open_split("synthetic_test", paths)
-  scenes = explore.pick_scenes(loader, 2, min_speed=1.0)
-  return paths, loader, scenes
-
-
-def _render(fig: Figure) -> bytes:
-  buf = io.BytesIO()
-  fig.savefig(buf, format="png", dpi=40)
-  assert buf.getvalue()[:4] == b"\x89PNG"
-  return buf.getvalue()
-
-
-def _line(ax, gid):
-  lines = [line for line in ax.get_lines() if line.get_gid() == gid]
-  assert len(lines) == 1, (gid, [line.get_gid() for line in ax.get_lines()])
-  return lines[0]
+  return viz_world(tmp_path_factory)
 
 
 def test_guidance_settings_zero_the_right_weights():
@@ -128,8 +103,8 @@ def test_sample_with_schedule_matches_the_sampler(planner):
     kinematic=explore.kinematic_rollouts(batch)[0],
   )
   panels, weights = fig.axes[:3], fig.axes[3]
-  np.testing.assert_allclose(_line(weights, "w_kin").get_ydata(), schedule.w_kin(progress(5)))
-  np.testing.assert_allclose(_line(weights, "w_tw").get_ydata(), schedule.w_tw(progress(5)))
+  np.testing.assert_allclose(line(weights, "w_kin").get_ydata(), schedule.w_kin(progress(5)))
+  np.testing.assert_allclose(line(weights, "w_tw").get_ydata(), schedule.w_tw(progress(5)))
   # r = 0: kinematic only (blue); r = 0.5: both (purple); r = 1: Tweedie only (orange).
   colors = [ax.spines["top"].get_edgecolor()[:3] for ax in panels]
   expected = [plots.KIN_COLOR, plots.OVERLAP_COLOR, plots.TW_COLOR]
@@ -142,7 +117,7 @@ def test_sample_with_schedule_matches_the_sampler(planner):
     plots.plot_denoising_trace(**explore.denoising_trace(planner, out, 0), steps=[5])
   with pytest.raises(ValueError, match=r"\(S, P, T, 3\)"):
     plots.plot_denoising_trace(np.zeros((5, 8, 3)), out.trace.w_kin, out.trace.w_tw)
-  _render(fig)
+  render(fig)
 
 
 def test_load_trained_model_restores_the_saved_params(tmp_path, planner):
@@ -206,7 +181,7 @@ def test_score_proposals_and_table(world):
   )
   assert [ax.get_title() for ax in fig.axes if ax.get_title()] == list(outputs)
   assert len(fig.axes) == len(outputs) + 1  # one shared colour bar
-  _render(fig)
+  render(fig)
 
 
 def test_settings_from_environment():

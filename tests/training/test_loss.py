@@ -55,35 +55,46 @@ def test_refused_combinations_name_the_fix():
   )
 
 
-def _grads(overrides, has_future):
+def _grad_fn(overrides):
+  """A jitted `has_future -> (loss, metrics, grads)` of the tiny model under `overrides`."""
   config = tiny_config(overrides)
   graphdef, params = nnx.split(build.build_model(config))
-  batch = random_batch(config, 3).replace(has_future=jnp.asarray(has_future))
+  batch = random_batch(config, 3)
   cfg = build.loss_config(config)
 
-  def loss(p):
-    return drivefuture_loss(
-      nnx.merge(graphdef, p), batch, jax.random.key(0), alpha=0.5, schedule=DDPMSchedule(), cfg=cfg
-    )
+  @jax.jit
+  def run(has_future):
+    def loss(p):
+      return drivefuture_loss(
+        nnx.merge(graphdef, p),
+        batch.replace(has_future=has_future),
+        jax.random.key(0),
+        alpha=0.5,
+        schedule=DDPMSchedule(),
+        cfg=cfg,
+      )
 
-  (value, metrics), grads = jax.value_and_grad(loss, has_aux=True)(params)
-  return value, metrics, grads
+    (value, metrics), grads = jax.value_and_grad(loss, has_aux=True)(params)
+    return value, metrics, grads
+
+  return lambda has_future: run(jnp.asarray(has_future))
 
 
 def test_mse_supervision_trains_an_auxiliary_world_model():
   """use_wm_to_dit=False with MSE: the world model learns from the regression alone."""
   overrides = ["train.future_supervision='mse'", "model.use_interact=False"]
-  value, metrics, grads = _grads([*overrides, "model.use_wm_to_dit=False"], [True, False, True])
+  grads_of = _grad_fn([*overrides, "model.use_wm_to_dit=False"])
+  value, metrics, grads = grads_of([True, False, True])
   wm_norm = sum(float(jnp.abs(g).sum()) for g in jax.tree.leaves(grads["world_model"]))
   assert wm_norm > 0 and float(metrics["future"]) > 0
   expected = 10.0 * metrics["plan"] + 10.0 * metrics["bev"] + 1.0 * metrics["future"]
   np.testing.assert_allclose(float(value), float(expected), rtol=1e-6)
   # without any future frame the regression has no target: the term is zero
-  _, metrics, grads = _grads([*overrides, "model.use_wm_to_dit=False"], [False, False, False])
+  _, metrics, grads = grads_of([False, False, False])
   assert float(metrics["future"]) == 0.0
   assert sum(float(jnp.abs(g).sum()) for g in jax.tree.leaves(grads["world_model"])) == 0.0
 
 
 def test_implicit_supervision_has_no_regression_term():
-  _, metrics, _ = _grads([], [True, True, False])
+  _, metrics, _ = _grad_fn([])([True, True, False])
   assert "future" not in metrics

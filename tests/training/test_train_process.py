@@ -14,6 +14,7 @@ import pytest
 
 from drivefuture_jax.data.paths import NavsimPaths
 from drivefuture_jax.data.stats import NAVTRAIN_STATS, trajectory_stats
+from drivefuture_jax.runs.configs import load_config
 from tests.conftest import ROOT, TINY_CONFIG
 
 pytestmark = pytest.mark.slow
@@ -115,7 +116,8 @@ def test_evaluate_writes_every_output(runs):
   header = (out / "scores.csv").read_text().splitlines()[0].split(",")
   assert header[0] == "token" and "ego_progress" in header and header[-1] == "score"
   proposals = np.load(out / "proposals.npz")
-  assert proposals["proposals"].shape[1:] == (4, 8, 3)
+  num_proposals = load_config(TINY_CONFIG).sampler.num_proposals
+  assert proposals["proposals"].shape[1:] == (num_proposals, 8, 3)
   assert len(proposals["tokens"]) == summary["tokens"]
   assert (out / "submission.pkl").stat().st_size > 0
   assert len(list((out / "plots").glob("*.png"))) == 2
@@ -168,7 +170,7 @@ def test_clear_errors(runs, args, message, tmp_path):
 
 
 def test_config_that_does_not_match_the_checkpoint(runs, tmp_path):
-  config = TINY_CONFIG
+  config = str(ROOT / "configs" / "demo.py")  # the demo's widths, not the tiny run's
   args = ["--split", "synthetic_test", "--workdir", str(runs["full"]), "--config", config]
   res = _evaluate(runs, *args, "--output", str(tmp_path / "out"), timeout=300)
   assert res.returncode == 2

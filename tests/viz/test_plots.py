@@ -5,44 +5,20 @@ independent numpy version of the paper's schedule; trajectories are read back fr
 lines; the camera projection is checked against the synthetic renderer's ray casting.
 """
 
-import io
-
 import numpy as np
 import pytest
-from matplotlib.figure import Figure
 
-from drivefuture_jax.data.features import FeatureSettings, compute_features
+from drivefuture_jax.data.features import compute_features
 from drivefuture_jax.data.maps import get_map
 from drivefuture_jax.diffusion.guidance import PFGSchedule, progress
 from drivefuture_jax.runs import explore
 from drivefuture_jax.viz import plots
-from tests.data.conftest_features import make_world, world_paths
-
-SETTINGS = FeatureSettings(
-  image_size=(32, 128), bev_size=(16, 32), bev_pixel_size=2.0, num_agents=6, jpeg_quality=90
-)
+from tests.figures import SETTINGS, line, render, viz_world
 
 
 @pytest.fixture(scope="module")
 def world(tmp_path_factory):
-  root = make_world(tmp_path_factory, "viz_world", seed=5)
-  paths = world_paths(root)
-  _, loader = explore.open_split("synthetic_test", paths)
-  scenes = explore.pick_scenes(loader, 2, min_speed=1.0)
-  return paths, loader, scenes
-
-
-def _render(fig: Figure) -> bytes:
-  buf = io.BytesIO()
-  fig.savefig(buf, format="png", dpi=40)
-  assert buf.getvalue()[:4] == b"\x89PNG"
-  return buf.getvalue()
-
-
-def _line(ax, gid):
-  lines = [line for line in ax.get_lines() if line.get_gid() == gid]
-  assert len(lines) == 1, (gid, [line.get_gid() for line in ax.get_lines()])
-  return lines[0]
+  return viz_world(tmp_path_factory)
 
 
 def _paper_weights(r, w_kin_max, rho, w_tw_max, nu):
@@ -62,7 +38,7 @@ def _paper_weights(r, w_kin_max, rho, w_tw_max, nu):
 def test_schedule_plot_curves_equal_weight_functions(schedule):
   fig = plots.plot_guidance_schedule(schedule, num_steps=11, num_points=101)
   ax = fig.axes[0]
-  kin, tw = _line(ax, "w_kin"), _line(ax, "w_tw")
+  kin, tw = line(ax, "w_kin"), line(ax, "w_tw")
   r = kin.get_xdata()
   np.testing.assert_allclose(r, np.linspace(0, 1, 101))
   np.testing.assert_allclose(kin.get_ydata(), np.asarray(schedule.w_kin(r)), atol=1e-6)
@@ -72,7 +48,7 @@ def test_schedule_plot_curves_equal_weight_functions(schedule):
   )
   np.testing.assert_allclose(kin.get_ydata(), ref_kin, atol=1e-5)
   np.testing.assert_allclose(tw.get_ydata(), ref_tw, atol=1e-5)
-  steps = _line(ax, "w_tw_steps")
+  steps = line(ax, "w_tw_steps")
   np.testing.assert_allclose(steps.get_xdata(), np.asarray(progress(11)))
   spans = [p for p in ax.patches if p.get_gid() == "overlap"]
   if schedule.nu < schedule.rho:
@@ -81,7 +57,7 @@ def test_schedule_plot_curves_equal_weight_functions(schedule):
     assert np.isclose(span.get_x() + span.get_width(), schedule.rho)
   else:
     assert spans == []
-  _render(fig)
+  render(fig)
 
 
 def test_schedule_grid_has_one_panel_per_schedule():
@@ -92,7 +68,7 @@ def test_schedule_grid_has_one_panel_per_schedule():
   visible = [ax for ax in fig.axes if ax.get_visible()]
   assert [ax.get_title() for ax in visible] == list(sweep)
   np.testing.assert_allclose(
-    _line(visible[2], "w_kin").get_ydata(),
+    line(visible[2], "w_kin").get_ydata(),
     np.asarray(sweep["rho=0.9"].w_kin(np.linspace(0, 1, 201))),
     atol=1e-6,
   )
@@ -127,10 +103,10 @@ def test_bev_scene_draws_map_agents_and_trajectories(world):
   assert {"map:lanes_polygons", "map:walkways", "ego", "proposals"} <= gids
   assert ax.xaxis_inverted() and not ax.yaxis_inverted()
   # Lines hold (y, x) and start at the rear axle.
-  sel = _line(ax, "selected")
+  sel = line(ax, "selected")
   np.testing.assert_allclose(sel.get_xdata(), np.r_[0.0, proposals[2, :, 1]])
   np.testing.assert_allclose(sel.get_ydata(), np.r_[0.0, proposals[2, :, 0]])
-  np.testing.assert_allclose(_line(ax, "human").get_ydata()[1:], human[:, 0])
+  np.testing.assert_allclose(line(ax, "human").get_ydata()[1:], human[:, 0])
   (lines,) = [c for c in ax.collections if c.get_gid() == "proposals"]
   np.testing.assert_allclose(np.stack(lines.get_segments())[:, 1:], proposals[..., 1::-1])
   np.testing.assert_allclose(lines.get_array(), scores)
@@ -142,7 +118,7 @@ def test_bev_scene_draws_map_agents_and_trajectories(world):
       proposals=proposals,
       scores=scores[:2],
     )
-  _render(fig)
+  render(fig)
 
 
 def test_bev_features_from_cached_features_alone(world):
@@ -172,13 +148,13 @@ def test_bev_features_from_cached_features_alone(world):
   c, s = np.cos(0.3), np.sin(0.3)
   front_left = (12.0 + 2.0 * c - 1.0 * s, 3.0 + 2.0 * s + 1.0 * c)
   assert any(np.allclose(v, front_left[::-1]) for v in corners), corners
-  np.testing.assert_allclose(_line(ax, "human").get_ydata()[1:], features["trajectory"][:, 0])
-  np.testing.assert_allclose(_line(ax, "selected").get_xdata()[1:], proposals[0, :, 1])
+  np.testing.assert_allclose(line(ax, "human").get_ydata()[1:], features["trajectory"][:, 0])
+  np.testing.assert_allclose(line(ax, "selected").get_xdata()[1:], proposals[0, :, 1])
   explicit = plots.plot_bev_features(cached, pixel_size=1.0, show_human=False)
   (image,) = explicit.axes[0].images
   np.testing.assert_allclose(image.get_extent(), (-16.0, 16.0, 0.0, 16.0))
   assert not [line for line in explicit.axes[0].get_lines() if line.get_gid() == "human"]
-  _render(fig)
+  render(fig)
 
 
 def test_projection_inverts_the_renderers_ground_rays(world):
@@ -205,7 +181,7 @@ def test_camera_panorama_projects_the_human_future_into_the_front_view(world):
   fig = plots.plot_camera_panorama(scene, selected=human, proposals=human[None] + [0, 1.0, 0])
   front = fig.axes[1]
   assert [ax.get_title() for ax in fig.axes] == ["CAM_L0", "CAM_F0", "CAM_R0"]
-  sel = _line(front, "selected")
+  sel = line(front, "selected")
   u, v = np.asarray(sel.get_xdata(), float), np.asarray(sel.get_ydata(), float)
   seen = np.isfinite(u)
   assert seen.sum() > 10
@@ -213,4 +189,4 @@ def test_camera_panorama_projects_the_human_future_into_the_front_view(world):
   # Driving ahead: the path runs up the image from the bottom, around the image centre.
   assert v[seen][0] > v[seen][-1]
   assert abs(np.median(u[seen]) - w / 2) < w / 4
-  _render(fig)
+  render(fig)
