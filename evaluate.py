@@ -39,7 +39,7 @@ from drivefuture_jax.metrics.pdm.split_scoring import (
   score_predictions,
 )
 from drivefuture_jax.runs.configs import (
-  apply_override,
+  apply_overrides,
   load_config,
   load_run_config,
   split_overrides,
@@ -124,9 +124,7 @@ def _config(args, overrides):
       for key, value in defaults.items():
         if key not in config.sampler:
           config.sampler[key] = value
-    for item in overrides:
-      key, _, raw = item.partition("=")
-      apply_override(config, key, raw)
+    apply_overrides(config, overrides)
     return config
   return load_config(DEFAULT_CONFIG, overrides)
 

@@ -42,7 +42,7 @@ from drivefuture_jax.data.errors import NavsimDataError
 from drivefuture_jax.data.splits import resolve_split
 from drivefuture_jax.metrics.intervals import Interval, bootstrap_interval, paired_difference
 from drivefuture_jax.metrics.pdm.split_scoring import COLUMNS, METRICS
-from drivefuture_jax.runs.configs import apply_override, load_config, split_overrides
+from drivefuture_jax.runs.configs import apply_overrides, load_config, split_overrides
 from drivefuture_jax.runs.evaluation import evaluate_planner
 from drivefuture_jax.runs.training import train
 from drivefuture_jax.training.compile_cache import enable_compilation_cache
@@ -127,9 +127,7 @@ def training_key(row: Row) -> str:
 
 def _with(config: ml_collections.ConfigDict, overrides: Sequence[str], seed: int):
   config = config.copy_and_resolve_references()
-  for item in overrides:
-    key, _, raw = item.partition("=")
-    apply_override(config, key, raw)
+  apply_overrides(config, overrides)
   config.seed = seed
   return config
 

@@ -81,12 +81,17 @@ def load_config(
   else:
     raise ValueError(f"config file {path} has no variants; pass {path} without ':{variant}'")
   config.lock()
+  apply_overrides(config, overrides)
+  return config
+
+
+def apply_overrides(config: ml_collections.ConfigDict, overrides: Sequence[str]) -> None:
+  """Applies `dotted.key=value` strings in order (see `apply_override`)."""
   for item in overrides:
     key, sep, raw = item.partition("=")
     if not sep:
       raise ValueError(f"override {item!r} is not of the form a.b=value")
     apply_override(config, key.strip(), raw.strip())
-  return config
 
 
 def split_overrides(argv: Sequence[str]) -> tuple[list[str], list[str]]:

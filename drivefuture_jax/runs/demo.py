@@ -24,7 +24,7 @@ from matplotlib.figure import Figure
 from drivefuture_jax import viz
 from drivefuture_jax.data.synthetic import generate
 from drivefuture_jax.runs import build
-from drivefuture_jax.runs.configs import apply_override, load_config, load_run_config
+from drivefuture_jax.runs.configs import apply_overrides, load_config, load_run_config
 from drivefuture_jax.runs.evaluation import evaluate_planner
 from drivefuture_jax.runs.training import train
 from drivefuture_jax.training.compile_cache import enable_compilation_cache
@@ -79,9 +79,7 @@ def run_demo(out: pathlib.Path, *, logs: int, epochs: int, seed: int, overrides=
     slug = name.split(" (")[0].replace(", ", "_").replace(" ", "_").lower()
     if "workdir" in run:
       cfg = load_run_config(workdir)
-      for item in run["config"] or ():
-        key, _, raw = item.partition("=")
-        apply_override(cfg, key, raw)
+      apply_overrides(cfg, run["config"] or ())
       summaries[name] = evaluate_planner(
         cfg,
         "synthetic_test",
