@@ -40,18 +40,19 @@ def principal_value(angle):
   return (angle + np.pi) % (2.0 * np.pi) - np.pi
 
 
-def normalize_angle(angle) -> np.ndarray:
+def normalize_angle(angle, xp=np) -> np.ndarray:
   """Wraps angles to [-pi, pi] as NAVSIM's `normalize_angle`: arctan2(sin a, cos a).
 
   Both ends occur: pi stays pi and -pi stays -pi (the sign of sin(a) picks the end).
 
   Args:
     angle: (...) radians.
+    xp: the array namespace, numpy or (inside jit) jax.numpy.
 
   Returns:
     (...) radians in [-pi, pi].
   """
-  return np.arctan2(np.sin(angle), np.cos(angle))
+  return xp.arctan2(xp.sin(angle), xp.cos(angle))
 
 
 # ---------------------------------------------------------------------------------------------

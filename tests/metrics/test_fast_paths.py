@@ -374,6 +374,21 @@ def test_simulate_matches_reference():
   np.testing.assert_allclose(got, expect, rtol=1e-9, atol=1e-9)
 
 
+def test_simulate_rows_do_not_depend_on_padding():
+  """Each row is tracked on its own: the padded rows of the compiled loop change nothing.
+
+  To rounding only: the matrix products of the profile fit (BLAS) block by the row count.
+  """
+  rng = np.random.default_rng(21)
+  ref, state = _random_references(rng, 19, stopped=3)
+  whole = simulation.simulate(ref, state)  # 19 rows run padded to 24
+  for rows in (slice(0, 1), slice(3, 16), slice(11, 19)):
+    got = simulation.simulate(ref[rows], state[rows])
+    np.testing.assert_allclose(got, whole[rows], rtol=1e-12, atol=1e-12)
+  assert [simulation._row_bucket(b) for b in (1, 3, 8, 9, 16, 17, 100)] == [1, 4, 8, 16, 16, 24, 104]
+  assert simulation.simulate(ref[:0], state[:0]).shape == (0, ref.shape[1], 11)
+
+
 def test_oriented_boxes_intersect_matches_corner_test():
   rng = np.random.default_rng(13)
   n = 50_000

@@ -17,7 +17,10 @@ import dataclasses
 import enum
 import functools
 
+import jax
+import jax.numpy as jnp
 import numpy as np
+from jax import lax
 
 from drivefuture_jax.geometry import local_to_global, normalize_angle, principal_value
 
@@ -336,23 +339,24 @@ def _lateral_operators(horizon: int, dt: float, wheel_base: float):
 
 
 def _lateral_lqr(
-  lat_err: np.ndarray,
-  head_err: np.ndarray,
-  steer: np.ndarray,
-  monomials: np.ndarray,
-  curv_terms: np.ndarray,
-  lin: np.ndarray,
+  lat_err,
+  head_err,
+  steer,
+  monomials,
+  curv_terms,
+  lin,
   *,
   horizon_time: float,
   q_lateral: tuple[float, float, float],
   r_lateral: float,
-) -> np.ndarray:
+):
   """One-step lateral LQR over the tracking horizon, in closed form.
 
   The horizon product of the Euler-discretised lateral dynamics
   S_k = I + dt v_k E01 + (dt v_k / L) E12 has only terms up to second order, because products of
   three strictly upper-triangular 3x3 matrices vanish; with v_k linear in k all of its sums are
-  polynomials in (v0, u) (see `_lateral_operators`).
+  polynomials in (v0, u) (see `_lateral_operators`). Operators only, so numpy and jax arrays
+  both work (`_track` runs it under jit).
 
   Args:
     lat_err, head_err, steer: (B,) initial lateral error, heading error, steering angle.
@@ -364,21 +368,120 @@ def _lateral_lqr(
   Returns:
     (B,) steering-rate commands.
   """
+  xp = jnp if isinstance(lat_err, jax.Array) else np
   sys = monomials @ lin
   a01, a12, a02, b0, b1 = sys[:, 0], sys[:, 1], sys[:, 2], sys[:, 3], sys[:, 4]
   g = monomials * curv_terms
   g1 = g[:, 0] + g[:, 1]
   g0 = g[:, 2] + g[:, 3] + g[:, 4]
   e0 = lat_err + a01 * head_err + a02 * steer + g0
-  e1 = normalize_angle(head_err + a12 * steer + g1)
+  e1 = normalize_angle(head_err + a12 * steer + g1, xp)
   q0, q1, q2 = q_lateral
   den = q0 * b0 * b0 + q1 * b1 * b1 + r_lateral
   tail = q0 * b0 * e0 + q1 * b1 * e1
   if q2:
     b2 = horizon_time
     den = den + q2 * b2 * b2
-    tail = tail + q2 * b2 * normalize_angle(steer)
+    tail = tail + q2 * b2 * normalize_angle(steer, xp)
   return -tail / den
+
+
+@functools.partial(jax.jit, static_argnames=("tracker", "bicycle", "wheel_base"))
+def _track(
+  init,
+  ref_x,
+  ref_y,
+  ref_h,
+  ref_sin,
+  ref_cos,
+  v_ref,
+  curv_terms,
+  lin,
+  *,
+  tracker,
+  bicycle,
+  wheel_base,
+):
+  """The 40-step recurrence of LQR tracking and bicycle propagation, one XLA loop.
+
+  Args:
+    init: (B, 11) initial states.
+    ref_x, ref_y, ref_h, ref_sin, ref_cos, v_ref: (T - 1, B) reference of each step.
+    curv_terms: (T - 1, B, 5) curvature sums of each step's horizon.
+    lin: (5, 5) from `_lateral_operators`.
+
+  Returns:
+    (T - 1, B, 7): x, y, heading, velocity, acceleration, steering rate, steering angle.
+  """
+  dt = tracker.discretization_time
+  gain_b = tracker.tracking_horizon * dt
+  lqr_gain = (
+    -1.0
+    / (gain_b * tracker.q_longitudinal * gain_b + tracker.r_longitudinal)
+    * gain_b
+    * tracker.q_longitudinal
+  )
+  stop_gain = -tracker.stopping_proportional_gain
+  accel_gain = dt / (dt + bicycle.accel_time_constant)
+  steer_gain = dt / (dt + bicycle.steering_angle_time_constant)
+  max_steer = bicycle.max_steering_angle
+
+  def step(state, ref):
+    x, y, h, v, accel, steer = state
+    rx, ry, rh, rsin, rcos, vr, curv = ref
+    # Initial tracking errors in the reference frame.
+    dx, dy = x - rx, y - ry
+    lat_err = -dx * rsin + dy * rcos
+    head_err = normalize_angle(h - rh, jnp)
+    dv = v - vr
+    stop = (vr <= tracker.stopping_velocity) & (v <= tracker.stopping_velocity)
+    accel_cmd = jnp.where(stop, stop_gain * dv, lqr_gain * dv)
+    u = accel_cmd * dt
+    monomials = jnp.stack([v, u, v * v, u * v, u * u], axis=1)
+    steer_rate_cmd = _lateral_lqr(
+      lat_err,
+      head_err,
+      steer,
+      monomials,
+      curv,
+      lin,
+      horizon_time=gain_b,
+      q_lateral=tracker.q_lateral,
+      r_lateral=tracker.r_lateral,
+    )
+    steer_rate_cmd = jnp.where(stop, 0.0, steer_rate_cmd)
+
+    # Bicycle model with first-order lags on the commands.
+    new_accel = accel + accel_gain * (accel_cmd - accel)
+    ideal_steer = steer + dt * steer_rate_cmd
+    new_steer_rate = (steer + steer_gain * (ideal_steer - steer) - steer) / dt
+    yaw_rate = v * jnp.tan(steer) / wheel_base
+    x = x + v * jnp.cos(h) * dt
+    y = y + v * jnp.sin(h) * dt
+    h = principal_value(h + yaw_rate * dt)
+    v = v + new_accel * dt
+    steer = jnp.minimum(jnp.maximum(steer + new_steer_rate * dt, -max_steer), max_steer)
+    out = jnp.stack([x, y, h, v, new_accel, new_steer_rate, steer], axis=-1)
+    return (x, y, h, v, new_accel, steer), out
+
+  state = tuple(
+    init[:, i]
+    for i in (
+      StateIndex.X,
+      StateIndex.Y,
+      StateIndex.HEADING,
+      StateIndex.VELOCITY_X,
+      StateIndex.ACCELERATION_X,
+      StateIndex.STEERING_ANGLE,
+    )
+  )
+  _, out = lax.scan(step, state, (ref_x, ref_y, ref_h, ref_sin, ref_cos, v_ref, curv_terms))
+  return out
+
+
+def _row_bucket(b: int) -> int:
+  """Padded row count: powers of two up to 8, then multiples of 8, so calls share programs."""
+  return max(1, 1 << max(b - 1, 0).bit_length()) if b <= 8 else -(-b // 8) * 8
 
 
 def simulate(
@@ -391,10 +494,12 @@ def simulate(
 ) -> np.ndarray:
   """Tracks reference poses with the LQR controller and the kinematic bicycle model.
 
-  Everything that does not depend on the simulated state (reference trigonometry, lookahead
-  velocities, curvature sums of each horizon) is computed before the recurrence; the loop keeps
-  the state as separate (B,) channels, and the derived channels (yaw rate, yaw acceleration) are
-  filled in after it.
+  Everything that does not depend on the simulated state (velocity and curvature profiles,
+  reference trigonometry, lookahead velocities, curvature sums of each horizon) is computed in
+  numpy before the recurrence; the recurrence itself is one jitted float64 XLA loop on the CPU
+  (`_track`), as 40 steps of small numpy operations cost far more in dispatch than in
+  arithmetic. Rows are padded (`_row_bucket`) so that calls share compiled programs. The derived
+  channels (yaw rate, yaw acceleration) are filled in after it.
 
   Args:
     reference: (B, T, 3) global reference poses at 0.1 s, T = 41 (index 0 is t = 0).
@@ -408,6 +513,11 @@ def simulate(
   dt = tracker.discretization_time
   horizon = tracker.tracking_horizon
   wheel_base = vehicle.wheel_base
+  init = np.broadcast_to(np.asarray(initial_state, dtype=np.float64), (b, NUM_STATE))
+  states = np.zeros((b, t, NUM_STATE))
+  states[:, 0] = init
+  if b == 0 or t < 2:
+    return states
   velocity_profile, curvature_profile = fit_velocity_curvature_profiles(
     reference,
     dt=dt,
@@ -417,81 +527,35 @@ def simulate(
   n_prof = velocity_profile.shape[1]
   steps = np.arange(t - 1)
   ref_idx = np.minimum(steps + horizon, n_prof - 1)
-  v_ref = velocity_profile[:, ref_idx].T.copy()  # (T - 1, B)
-  ref_stopped = v_ref <= tracker.stopping_velocity
   curv_idx = np.minimum(steps[:, None] + np.arange(horizon)[None], ref_idx[:, None])
   lin, curv_op = _lateral_operators(horizon, float(dt), float(wheel_base))
-  curv_terms = np.moveaxis(curvature_profile[:, curv_idx] @ curv_op, 1, 0).copy()  # (T-1, B, 5)
-  ref_x = reference[:, :, 0].T.copy()
-  ref_y = reference[:, :, 1].T.copy()
-  ref_h = reference[:, :, 2].T.copy()
-  ref_sin, ref_cos = np.sin(ref_h), np.cos(ref_h)
-
-  init = np.broadcast_to(np.asarray(initial_state, dtype=np.float64), (b, NUM_STATE))
-  gain_b = horizon * dt
-  lqr_gain = (
-    -1.0
-    / (gain_b * tracker.q_longitudinal * gain_b + tracker.r_longitudinal)
-    * gain_b
-    * tracker.q_longitudinal
-  )
-  stop_gain = -tracker.stopping_proportional_gain
-  accel_gain = dt / (dt + bicycle.accel_time_constant)
-  steer_gain = dt / (dt + bicycle.steering_angle_time_constant)
-  max_steer = bicycle.max_steering_angle
-  x, y, h = init[:, 0].copy(), init[:, 1].copy(), init[:, 2].copy()
-  v = init[:, StateIndex.VELOCITY_X].copy()
-  accel = init[:, StateIndex.ACCELERATION_X].copy()
-  steer = init[:, StateIndex.STEERING_ANGLE].copy()
-  out = np.empty((6, t - 1, b))  # x, y, heading, velocity, acceleration, steering rate
-  steer_out = np.empty((t - 1, b))
-  monomials = np.empty((b, 5))
-  for idx in range(t - 1):
-    # Initial tracking errors in the reference frame.
-    dx, dy = x - ref_x[idx], y - ref_y[idx]
-    lat_err = -dx * ref_sin[idx] + dy * ref_cos[idx]
-    head_err = normalize_angle(h - ref_h[idx])
-    dv = v - v_ref[idx]
-    stop = ref_stopped[idx] & (v <= tracker.stopping_velocity)
-    accel_cmd = np.where(stop, stop_gain * dv, lqr_gain * dv)
-    u = accel_cmd * dt
-    monomials[:, 0] = v
-    monomials[:, 1] = u
-    np.multiply(v, v, out=monomials[:, 2])
-    np.multiply(u, v, out=monomials[:, 3])
-    np.multiply(u, u, out=monomials[:, 4])
-    steer_rate_cmd = _lateral_lqr(
-      lat_err,
-      head_err,
-      steer,
-      monomials,
-      curv_terms[idx],
-      lin,
-      horizon_time=gain_b,
-      q_lateral=tracker.q_lateral,
-      r_lateral=tracker.r_lateral,
-    )
-    steer_rate_cmd[stop] = 0.0
-
-    # Bicycle model with first-order lags on the commands.
-    new_accel = accel + accel_gain * (accel_cmd - accel)
-    ideal_steer = steer + dt * steer_rate_cmd
-    new_steer_rate = (steer + steer_gain * (ideal_steer - steer) - steer) / dt
-    yaw_rate = v * np.tan(steer) / wheel_base
-    x = x + v * np.cos(h) * dt
-    y = y + v * np.sin(h) * dt
-    h = principal_value(h + yaw_rate * dt)
-    v = v + new_accel * dt
-    steer = np.minimum(np.maximum(steer + new_steer_rate * dt, -max_steer), max_steer)
-    accel = new_accel
-    out[0, idx], out[1, idx], out[2, idx], out[3, idx] = x, y, h, v
-    out[4, idx], out[5, idx] = accel, new_steer_rate
-    steer_out[idx] = steer
-
-  states = np.zeros((b, t, NUM_STATE))
-  states[:, 0] = init
+  pad = _row_bucket(b) - b
+  rows = np.concatenate([np.arange(b), np.zeros(pad, dtype=np.int64)]) if pad else slice(None)
+  reference = reference[rows]
+  v_ref = velocity_profile[rows][:, ref_idx].T  # (T - 1, B)
+  curv_terms = np.moveaxis(curvature_profile[rows][:, curv_idx] @ curv_op, 1, 0)  # (T-1, B, 5)
+  ref_h = reference[:, :-1, 2].T
+  # The scorer is host code: small sequential updates run best on the CPU, whatever the default
+  # device of the process.
+  with jax.enable_x64(True), jax.default_device(jax.devices("cpu")[0]):
+    out = np.asarray(
+      _track(
+        init[rows],
+        reference[:, :-1, 0].T,
+        reference[:, :-1, 1].T,
+        ref_h,
+        np.sin(ref_h),
+        np.cos(ref_h),
+        v_ref,
+        curv_terms,
+        lin,
+        tracker=tracker,
+        bicycle=bicycle,
+        wheel_base=float(wheel_base),
+      )
+    )[:, :b]
   rest = states[:, 1:]
-  for channel, values in zip(
+  for k, channel in enumerate(
     (
       StateIndex.X,
       StateIndex.Y,
@@ -499,12 +563,10 @@ def simulate(
       StateIndex.VELOCITY_X,
       StateIndex.ACCELERATION_X,
       StateIndex.STEERING_RATE,
-    ),
-    out,
-    strict=True,
+      StateIndex.STEERING_ANGLE,
+    )
   ):
-    rest[..., channel] = values.T
-  rest[..., StateIndex.STEERING_ANGLE] = steer_out.T
+    rest[..., channel] = out[..., k].T
   rest[..., StateIndex.ANGULAR_VELOCITY] = (
     rest[..., StateIndex.VELOCITY_X] * np.tan(rest[..., StateIndex.STEERING_ANGLE]) / wheel_base
   )
