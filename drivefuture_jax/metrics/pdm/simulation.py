@@ -6,9 +6,10 @@ propagated by the kinematic bicycle model with first-order actuator lags
 (`batch_kinematic_bicycle.py`). All constants are NAVSIM's defaults.
 
 Shapes: P proposals (any leading batch shape works), T = 41 states, 11 state channels
-(`StateIndex`). Everything is float64 numpy: the scorer compares values against thresholds with
-strict inequalities, so it keeps NAVSIM's precision. The 40 simulation steps are a recurrence;
-each step is vectorized over all proposals of all scenes.
+(`StateIndex`). Everything is float64: the scorer compares values against thresholds with
+strict inequalities, so it keeps NAVSIM's precision. The 40 simulation steps are a recurrence,
+vectorized over all proposals of all scenes; it runs as one jitted float64 XLA loop on the CPU
+(`_track`), everything around it in numpy.
 """
 
 from __future__ import annotations
