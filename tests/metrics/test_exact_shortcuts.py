@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import shapely
 
-from drivefuture_jax.geometry import nuplan_box_corners
+from drivefuture_jax.geometry import box_corners, nuplan_box_corners
 from drivefuture_jax.metrics.pdm import (
   cache_builder,
   geometry,
@@ -56,6 +56,27 @@ def test_box_centroids_equal_geos():
     polygons = shapely.polygons(nuplan_box_corners(*boxes.T))
     expect = shapely.get_coordinates(shapely.centroid(polygons))
     got = geometry.box_centroids(boxes.reshape(40, 50, 5)).reshape(-1, 2)
+    np.testing.assert_array_equal(got, expect)
+
+
+def test_quad_centroids_of_moved_boxes_equal_geos():
+  """PDM-Closed's forecast polygons: `box_corners` moved along a velocity, both orientations."""
+  rng = np.random.default_rng(1)
+  for offset in (0.0, 6e5, 4e6):
+    boxes = np.c_[
+      offset + rng.uniform(-100, 100, (500, 2)),
+      rng.uniform(-7, 7, 500),
+      rng.uniform(0.0, 20, 500),
+      rng.uniform(0.0, 5, 500),
+    ]
+    boxes[::13, 4] = 0.0
+    corners = box_corners(*boxes.T)
+    corners[::3] = corners[::3, ::-1]  # clockwise rings
+    moved = corners[None] + np.arange(0, 41, 2)[:, None, None, None] * 0.1 * rng.normal(
+      0, 8, (1, 500, 1, 2)
+    )
+    expect = shapely.get_coordinates(shapely.centroid(shapely.polygons(moved.reshape(-1, 4, 2))))
+    got = geometry.quad_centroids(moved).reshape(-1, 2)
     np.testing.assert_array_equal(got, expect)
 
 

@@ -385,7 +385,8 @@ def test_simulate_rows_do_not_depend_on_padding():
   for rows in (slice(0, 1), slice(3, 16), slice(11, 19)):
     got = simulation.simulate(ref[rows], state[rows])
     np.testing.assert_allclose(got, whole[rows], rtol=1e-12, atol=1e-12)
-  assert [simulation._row_bucket(b) for b in (1, 3, 8, 9, 16, 17, 100)] == [1, 4, 8, 16, 16, 24, 104]
+  buckets = [simulation._row_bucket(b) for b in (1, 3, 8, 9, 16, 17, 100)]
+  assert buckets == [1, 4, 8, 16, 16, 24, 104]
   assert simulation.simulate(ref[:0], state[:0]).shape == (0, ref.shape[1], 11)
 
 

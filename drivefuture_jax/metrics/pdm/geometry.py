@@ -32,7 +32,17 @@ def box_centroids(boxes: np.ndarray) -> np.ndarray:
   centroids.
   """
   boxes = np.asarray(boxes, dtype=np.float64)
-  corners = nuplan_box_corners(*np.moveaxis(boxes, -1, 0)).reshape(-1, 4, 2)
+  corners = nuplan_box_corners(*np.moveaxis(boxes, -1, 0))
+  return quad_centroids(corners)
+
+
+def quad_centroids(corners: np.ndarray) -> np.ndarray:
+  """GEOS centroids of the polygons with these four corners: (..., 4, 2) -> (..., 2), bit for bit.
+
+  `shapely.centroid(shapely.polygons(corners))` without the geometry objects.
+  """
+  shape = corners.shape[:-2]
+  corners = np.asarray(corners, dtype=np.float64).reshape(-1, 4, 2)
   # GEOS's `Centroid` of the closed ring p0 p1 p2 p3 p0: triangles fanned from p0, each adding
   # sign * area2 * (sum of its vertices) in ring order, sign -1 for a counter-clockwise ring;
   # the two triangles with a repeated p0 add zeros. Centroid = sum / 3 / area sum.
@@ -55,7 +65,7 @@ def box_centroids(boxes: np.ndarray) -> np.ndarray:
   odd = ~(ccw | ((a1 < 0) & (a2 < 0)))
   if odd.any():
     out[odd] = shapely.get_coordinates(shapely.centroid(shapely.polygons(corners[odd])))
-  return out.reshape(boxes.shape[:-1] + (2,))
+  return out.reshape(shape + (2,))
 
 
 def _box_axes(corners: np.ndarray) -> np.ndarray:

@@ -49,6 +49,7 @@ from drivefuture_jax.geometry import (
   normalize_angle,
   with_vertex_headings,
 )
+from drivefuture_jax.metrics.pdm import geometry
 from drivefuture_jax.metrics.pdm.metric_cache import OBJECT_CLASSES
 from drivefuture_jax.metrics.pdm.simulation import PACIFICA, VehicleParameters
 
@@ -306,7 +307,14 @@ def closed_loop_observation(
     polygons[i, : len(order)] = shapely.polygons(corners + delta_t * dxy[:, None])
     polygons[i, len(order) :] = red_polys
   trees = [shapely.STRtree(row, node_capacity=10) for row in polygons]
-  centroids = shapely.centroid(polygons)
+  # GEOS centroids: the boxes' in numpy (the same bits), the red lights' from GEOS.
+  xy = np.empty(polygons.shape + (2,))
+  xy[:, : len(order)] = geometry.quad_centroids(
+    corners[None] + samples[:, None, None, None] * config.dt * dxy[None, :, None]
+  )
+  if red_ids:
+    xy[:, len(order) :] = shapely.get_coordinates(shapely.centroid(red_polys))[None]
+  centroids = shapely.points(xy)
 
   n = polygons.shape[1]
   is_red = np.zeros(n, dtype=bool)
