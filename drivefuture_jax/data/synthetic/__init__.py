@@ -4,8 +4,9 @@
 NUPLAN_MAPS_ROOT (`out/maps`) and split files (`out/splits`); the command line is
 `python -m drivefuture_jax.data.synthetic --out DIR --logs N --seed S`. Modules: `world` (road
 network, signals, map layers), `traffic` (road users and the ego driver), `render` (cameras),
-`lidar` (merged point clouds, `.pcd`), `writers` (GPKG, pickles, YAML) and `generator` (the whole
-pipeline).
+`lidar` (merged point clouds, `.pcd`), `writers` (GPKG, pickles, YAML), `scenarios` (staged
+families of events that reward foresight, `--scenarios`, and their per-token labels) and
+`generator` (the whole pipeline).
 """
 
 from drivefuture_jax.data.synthetic.generator import (

@@ -2,6 +2,8 @@
 
 Writes DIR/openscene (OPENSCENE_DATA_ROOT), DIR/maps (NUPLAN_MAPS_ROOT) and DIR/splits, then
 prints a summary with the frames per second and the environment variables to export.
+`--scenarios lead_brake,cut_in,...` (or `all`) stages scenario families, each split's logs taking
+them in turn, and writes DIR/openscene/scenario_labels.json (token -> family).
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ import sys
 from pathlib import Path
 
 from drivefuture_jax.data.synthetic.generator import generate
+from drivefuture_jax.data.synthetic.scenarios import FAMILIES, NAMES, parse_scenarios
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -24,6 +27,13 @@ def _size(text: str) -> tuple[int, int]:
   if w < 32 or h < 18:
     raise argparse.ArgumentTypeError(f"--image-size {text} is too small (at least 32x18)")
   return w, h
+
+
+def _scenarios(text: str) -> tuple[str, ...] | None:
+  try:
+    return parse_scenarios(text)
+  except ValueError as e:
+    raise argparse.ArgumentTypeError(str(e)) from e
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -45,6 +55,13 @@ def main(argv: list[str] | None = None) -> int:
   p.add_argument("--two-stage-groups", type=int, default=3, help="stage-1 scenes per hard log")
   p.add_argument("--two-stage-pairs", type=int, default=3, help="stage-2 pairs per stage-1 scene")
   p.add_argument("--workers", type=int, default=1, help="processes writing logs in parallel")
+  p.add_argument(
+    "--scenarios",
+    type=_scenarios,
+    default=None,
+    help=f"scenario families ({', '.join(NAMES)}; all = {','.join(FAMILIES)}); default: the "
+    "plain world",
+  )
   a = p.parse_args(argv)
   try:
     summary = generate(
@@ -57,6 +74,7 @@ def main(argv: list[str] | None = None) -> int:
       groups_per_log=a.two_stage_groups,
       pairs_per_group=a.two_stage_pairs,
       workers=a.workers,
+      scenarios=a.scenarios,
     )
   except ValueError as e:
     print(f"error: {e}", file=sys.stderr)

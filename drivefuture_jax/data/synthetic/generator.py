@@ -12,6 +12,7 @@ openscene/synthetic_hard_two_stage/{openscene_meta_datas/<log>.pkl,
                                     synthetic_scene_pickles/<17-hex>.pkl,
                                     synthetic_scenes_attributes.csv}
 splits/<name>.yaml, splits/scene_filter/<name>.yaml                         (NAVSIM's format)
+openscene/scenario_labels.json                   (only with `scenarios`: token -> family)
 ```
 
 Every frame NAVSIM may load, stage 1 or stage 2, history or future, has its 8 camera images and
@@ -22,6 +23,10 @@ hard split are therefore at least `hard_log_frames(groups_per_log)` long.
 
 The split files are mirrored under `openscene/splits/` so that `${OPENSCENE_DATA_ROOT}/splits`
 finds them too. Everything is a function of the seed: the same seed gives the same bytes.
+
+With `scenarios` (`--scenarios`), the logs of each split take the families in turn (see
+`scenarios`); a family log draws its traffic and tokens from streams of its own, so `default`
+logs are the bytes the plain world has. Without it nothing changes and no labels are written.
 """
 
 from __future__ import annotations
@@ -38,6 +43,7 @@ import numpy as np
 import shapely
 
 from drivefuture_jax.data.synthetic import geometry as geo
+from drivefuture_jax.data.synthetic import scenarios as scn
 from drivefuture_jax.data.synthetic import traffic, writers
 from drivefuture_jax.data.synthetic.lidar import LidarScanner, encode_pcd
 from drivefuture_jax.data.synthetic.render import Renderer, encode_jpeg
@@ -77,6 +83,7 @@ class LogResult:
   groups: tuple  # (orig, prev, ((syn_now, syn_prev), ...)) for hard logs
   synthetic_rows: tuple
   seconds: float
+  scenario: dict | None = None  # the family, its event and labelled tokens (with scenarios)
 
 
 def plan_logs(num_logs: int, num_hard_logs: int) -> list[LogPlan]:
@@ -449,6 +456,7 @@ def write_log(
   image_size: tuple,
   groups_per_log: int = 3,
   pairs_per_group: int = 3,
+  scenario: str | None = None,
 ) -> LogResult:
   """Simulates, renders and writes one log (and its stage-2 scenes for a hard log).
 
@@ -461,9 +469,14 @@ def write_log(
     image_size: (width, height) of the camera images.
     groups_per_log: stage-1 scenes with stage-2 scenes (hard logs).
     pairs_per_group: stage-2 (now, prev) pairs per stage-1 scene.
+    scenario: a family of `scenarios.NAMES` to stage (None: the plain world, no labels;
+      "default": the plain world, labelled).
 
   Returns:
     The log's tokens, image count and two-stage groups.
+
+  Raises:
+    ValueError: a family could not be staged in `scenarios.TRIES` draws.
   """
   t0 = time.perf_counter()
   if plan.hard:
@@ -477,7 +490,16 @@ def write_log(
   time_offset = float(rng.uniform(0.0, 600.0))
   # A stream of its own, so that the wobble leaves the traffic and the tokens as they were.
   wobble = traffic.EgoWobble.draw(np.random.default_rng([seed, plan.index, 3]))
-  trace = traffic.simulate(world, rng, config, num_frames, time_offset, wobble)
+  label = None
+  if scenario in (None, scn.DEFAULT):
+    trace = traffic.simulate(world, rng, config, num_frames, time_offset, wobble)
+    if scenario is not None:
+      label = {"family": scn.DEFAULT, "frames": [scn.FIRST_TOKEN, num_frames - scn.FUTURE_FRAMES]}
+  else:
+    family = scn.family_index(scenario)
+    trace, event, label = _staged_trace(world, seed, plan, scenario, config, num_frames, wobble)
+    time_offset = event.time_offset_s
+    token_rng = np.random.default_rng([seed, plan.index, 2, family])
   log_name = log_name_of(seed, plan, num_frames)
   log_token = token_rng.bytes(8).hex()
   tokens = [token_rng.bytes(8).hex() for _ in range(num_frames)]
@@ -523,9 +545,87 @@ def write_log(
       pairs_per_group,
     )
     images += n_img
+  if label is not None:
+    lo, hi = label.pop("frames")
+    label = {"data_split": plan.data_split, **label, "tokens": tokens[lo:hi]}
   return LogResult(
-    log_name, plan.data_split, tuple(tokens), images, groups, rows, time.perf_counter() - t0
+    log_name,
+    plan.data_split,
+    tuple(tokens),
+    images,
+    groups,
+    rows,
+    time.perf_counter() - t0,
+    label,
   )
+
+
+def _staged_trace(world, seed, plan, family, config, num_frames, wobble) -> tuple:
+  """Stages a family until the simulated log shows its event (its own random streams).
+
+  Returns:
+    (trace, staged event, label: family, event frame, actors' tracks, the labelled frames).
+  """
+  reason = ""
+  for attempt in range(scn.TRIES):
+    rng = np.random.default_rng([seed, plan.index, 4, scn.family_index(family), attempt])
+    event = scn.stage(family, world, rng, num_frames)
+    trace = traffic.simulate(
+      world, rng, config, num_frames, event.time_offset_s, wobble, event.staging
+    )
+    reason = scn.check(event, trace, world)
+    if reason is None:
+      frames = scn.labelled_frames(event.event_frame, num_frames)
+      label = {
+        "family": family,
+        "event_frame": event.event_frame,
+        "event_time_s": event.event_frame * scn.FRAME_S,
+        "tracks": list(trace.staged_tracks),
+        "tries": attempt + 1,
+        "location": plan.location,
+        **event.info,
+        "frames": [frames.start, frames.stop],
+      }
+      return trace, event, label
+  raise ValueError(
+    f"could not stage {family} in log {plan.index} ({plan.location}, seed {seed}) in "
+    f"{scn.TRIES} draws (last: {reason}); try another --seed or fewer families"
+  )
+
+
+def assign_scenarios(plans: list[LogPlan], families: tuple, seed: int) -> list[tuple]:
+  """The family of each log: each split's logs take the families in turn.
+
+  A family log whose location has no place for its family (a merge, say) moves to the next
+  location that has one.
+
+  Args:
+    plans: the logs (`plan_logs`).
+    families: the mix (`scenarios.parse_scenarios`).
+    seed: world seed.
+
+  Returns:
+    (plan, family) per log.
+
+  Raises:
+    ValueError: no location of this seed's worlds can stage a family.
+  """
+  rank: dict = {}
+  out = []
+  names = [loc.name for loc in LOCATIONS]
+  for p in plans:
+    k = rank.get(p.data_split, 0)
+    rank[p.data_split] = k + 1
+    family = families[k % len(families)]
+    if family != scn.DEFAULT:
+      start = names.index(p.location)
+      order = names[start:] + names[:start]
+      fits = [n for n in order if scn.can_stage(family, _world(seed, n))]
+      if not fits:
+        raise ValueError(f"no world of seed {seed} has a place for {family}; try another --seed")
+      p = dataclasses.replace(p, location=fits[0])
+    out.append((p, family))
+  return out
 
 
 def generate(
@@ -539,6 +639,7 @@ def generate(
   groups_per_log: int = 3,
   pairs_per_group: int = 3,
   workers: int = 1,
+  scenarios: tuple | None = None,
 ) -> dict:
   """Writes the whole synthetic world under `out`.
 
@@ -553,9 +654,11 @@ def generate(
     groups_per_log: stage-1 scenes with stage-2 scenes per hard log.
     pairs_per_group: stage-2 (now, prev) pairs per stage-1 scene.
     workers: processes writing logs in parallel.
+    scenarios: families to stage (`scenarios.parse_scenarios`), each split's logs taking them in
+      turn, and `openscene/scenario_labels.json` written; None: the plain world.
 
   Returns:
-    Summary: counts, seconds, frames per second, paths.
+    Summary: counts, seconds, frames per second, paths (and logs per family with scenarios).
   """
   if frames_per_log < 18:
     raise ValueError(
@@ -568,11 +671,15 @@ def generate(
       shutil.rmtree(out / sub)
   hard = max(1, num_logs // 4) if num_hard_logs is None else num_hard_logs
   plans = plan_logs(num_logs, hard)
+  if scenarios:
+    assigned = assign_scenarios(plans, tuple(scenarios), seed)
+  else:
+    assigned = [(p, None) for p in plans]
   worlds = [_world(seed, loc.name) for loc in LOCATIONS]
   writers.write_maps(worlds, out / "maps")
   args = [
-    (out, seed, p, frames_per_log, tuple(image_size), groups_per_log, pairs_per_group)
-    for p in plans
+    (out, seed, p, frames_per_log, tuple(image_size), groups_per_log, pairs_per_group, family)
+    for p, family in assigned
   ]
   if workers > 1:
     with concurrent.futures.ProcessPoolExecutor(max_workers=workers) as pool:
@@ -615,9 +722,16 @@ def generate(
   )
   w.writerows(rows)
   csv_path.write_text(buf.getvalue())
+  extra = {}
+  if scenarios:
+    logs = {r.log_name: {k: v for k, v in r.scenario.items() if k != "tokens"} for r in results}
+    tokens = {t: r.scenario["family"] for r in results for t in r.scenario["tokens"]}
+    scn.write_labels(out / "openscene", tuple(scenarios), logs, tokens)
+    extra["scenarios"] = {f: sum(v["family"] == f for v in logs.values()) for f in scenarios}
   seconds = time.perf_counter() - t_start
   n_frames = sum(len(r.tokens) for r in results)
   return {
+    **extra,
     "out": str(out),
     "logs": {s: len(v) for s, v in logs_of.items()},
     "frames": n_frames,

@@ -11,6 +11,11 @@ when the approaching traffic can stop, others walk along the walkways; parked ca
 barriers stand still. The logged ego keeps a few centimetres off its lane centre (`EgoWobble`),
 as a human driver does; the simulation itself is lane-based, so the wobble moves only the logged
 pose, never the traffic.
+
+A `Staging` (built by `scenarios`) places the ego and scripted actors for one event: vehicles that
+hold still during the warm-up, brake, change lanes into the ego's lane or speed up at a set time,
+a pedestrian who steps across the road (vehicles yield to it) and extra static objects. Without a
+staging nothing of this runs and the simulation draws exactly the random numbers it always did.
 """
 
 from __future__ import annotations
@@ -141,6 +146,82 @@ class EgoWobble:
     return moved, float(np.hypot(along, d1)), kappa + d2
 
 
+@dataclasses.dataclass(frozen=True)
+class StagedVehicle:
+  """A vehicle placed by a `Staging` at the first frame (times relative to the first frame).
+
+  Attributes:
+    route: element fids it drives along, from the one it starts on.
+    s: arc length on `route[0]` at the first frame (centre; rear axle for the ego).
+    v: speed at the first frame in m/s.
+    speed_factor: desired speed over the speed limit.
+    dims: (length, width, height) in metres (ignored for the ego).
+    brakes: (t0, t1, deceleration) hard-braking windows.
+    lane_change: (t0, duration, target route, lateral offset) or (): at t0 the vehicle moves onto
+      `target route[0]` (a lane beside the one it is on, `lateral offset` metres to the left of
+      it) at the same fraction of the lane and drifts over onto its centre within `duration`.
+    boost: (t0, speed factor, maximum acceleration) or (): from t0 it wants to go faster.
+  """
+
+  route: tuple
+  s: float
+  v: float
+  speed_factor: float
+  dims: tuple = (4.7, 1.9, 1.6)
+  brakes: tuple = ()
+  lane_change: tuple = ()
+  boost: tuple = ()
+
+
+@dataclasses.dataclass(frozen=True)
+class StagedPedestrian:
+  """A pedestrian who stands still, then walks straight across the road from time t0.
+
+  The position is `base + u * normal` with u going from `u0` to `u1` at `speed`; a vehicle on a
+  lane in `lanes` yields while the pedestrian is within the lane's half width + 1 m of its centre.
+
+  Attributes:
+    base: (x, y) reference point of the walking line.
+    normal: (x, y) unit vector along which the pedestrian walks.
+    u0: start position along `normal`.
+    u1: end position along `normal` (where it stops).
+    t0: seconds after the first frame at which it starts walking.
+    speed: walking speed in m/s.
+    height: metres.
+    lanes: lane fid -> (arc length where the walking line crosses it, u of the lane centre).
+  """
+
+  base: tuple
+  normal: tuple
+  u0: float
+  u1: float
+  t0: float
+  speed: float
+  height: float
+  lanes: dict
+
+
+@dataclasses.dataclass(frozen=True)
+class Staging:
+  """The ego and the scripted actors of one staged event (see `scenarios`).
+
+  Attributes:
+    ego: where the ego starts (its route and speed); it holds still during the warm-up.
+    actors: other vehicles placed for the event (they hold still during the warm-up too).
+    pedestrians: pedestrians placed for the event.
+    statics: (name, x, y, yaw, length, width, height) of extra static objects.
+    clear_elements: lanes and connectors from which the random traffic is removed.
+    clear_crosswalks: crosswalk indices whose random crossers are removed.
+  """
+
+  ego: StagedVehicle
+  actors: tuple = ()
+  pedestrians: tuple = ()
+  statics: tuple = ()
+  clear_elements: frozenset = frozenset()
+  clear_crosswalks: frozenset = frozenset()
+
+
 @dataclasses.dataclass
 class _Vehicle:
   track: str
@@ -163,6 +244,11 @@ class _Vehicle:
   committed: set = dataclasses.field(default_factory=set)
   is_ego: bool = False
   odometer: float = 0.0  # metres driven since spawning
+  hold_until: float = -np.inf  # a staged vehicle stands still until the first frame
+  lane_change: tuple = ()  # (t0, t1, target route, lateral offset), absolute times
+  boost: tuple = ()  # (t0, speed factor, maximum acceleration), absolute time
+  lateral: float = 0.0  # offset from the lane centre during a lane change (left positive)
+  lateral_rate: float = 0.0  # its time derivative
 
 
 @dataclasses.dataclass
@@ -179,6 +265,8 @@ class _Pedestrian:
   cum: np.ndarray | None = None
   s: float = 0.0
   speed: float = 1.3
+  stepout: StagedPedestrian | None = None  # a staged pedestrian walking across the road
+  t0: float = 0.0  # absolute time at which a staged pedestrian starts walking
 
 
 @dataclasses.dataclass(frozen=True)
@@ -222,11 +310,13 @@ class Trace:
     frames: one state per 2 Hz frame.
     route_roadblocks: lane group / lane group connector fids along the ego route, in order.
     ego_route: element fids of the ego route.
+    staged_tracks: track tokens of a staging's actors, then of its pedestrians (in its order).
   """
 
   frames: list
   route_roadblocks: list
   ego_route: list
+  staged_tracks: tuple = ()
 
 
 def _token(rng: np.random.Generator) -> str:
@@ -243,6 +333,7 @@ class Simulation:
     time_offset_s: world clock at the first frame (phases the traffic lights).
     duration_s: seconds from the first to the last frame.
     wobble: the logged ego's offset from its lane centre (None: exactly on it).
+    staging: a staged event (None: the random traffic only).
   """
 
   def __init__(
@@ -253,6 +344,7 @@ class Simulation:
     time_offset_s: float,
     duration_s: float,
     wobble: EgoWobble | None = None,
+    staging: Staging | None = None,
   ):
     self.world = world
     self.rng = rng
@@ -275,7 +367,12 @@ class Simulation:
         self._lane_crosswalks.setdefault(lf, []).append((s0, s1, u, k))
     self.vehicles: list[_Vehicle] = []
     self.pedestrians: list[_Pedestrian] = []
+    self._stepout_lanes: dict = {}  # lane fid -> [(s, u of the lane centre, pedestrian)]
+    self._scripted: list[_Vehicle] = []
+    self.staged_tracks: tuple = ()
     self._spawn()
+    if staging is not None:
+      self._stage(staging)
 
   @staticmethod
   def _element_curve_speed(points: np.ndarray, cum: np.ndarray) -> float:
@@ -439,6 +536,99 @@ class Simulation:
       statics.append(("barrier", x, y, yaw, 2.0, 0.5, 1.0))
     self.statics = [(_token(rng), *s) for s in statics]
 
+  def _stage(self, staging: Staging) -> None:
+    """Replaces the random ego by the staged one, clears its surroundings, adds the actors."""
+    rng, t_first = self.rng, self.t_first
+
+    def vehicle(spec: StagedVehicle, is_ego: bool) -> _Vehicle:
+      if is_ego:
+        length, width, height = EGO_LENGTH, EGO_WIDTH, EGO_HEIGHT
+        front, rear = EGO_REAR_AXLE_TO_CENTER + length / 2.0, EGO_REAR_AXLE_TO_CENTER - length / 2.0
+      else:
+        length, width, height = spec.dims
+        front, rear = length / 2.0, -length / 2.0
+      v = _Vehicle(
+        track=self.ego.track if is_ego else _token(rng),
+        length=length,
+        width=width,
+        height=height,
+        route=list(spec.route),
+        idx=0,
+        s=spec.s,
+        v=spec.v,
+        front=front,
+        rear=rear,
+        speed_factor=spec.speed_factor,
+        brakes=tuple((t_first + a, t_first + b, d) for a, b, d in spec.brakes),
+        is_ego=is_ego,
+        hold_until=t_first,
+      )
+      if is_ego:
+        v.a_max, v.b, v.headway, v.min_gap = 1.4, 2.2, 1.5, 3.0
+      if spec.lane_change:
+        t0, duration, target, offset = spec.lane_change
+        v.lane_change = (t_first + t0, t_first + t0 + duration, tuple(target), offset)
+      if spec.boost:
+        v.boost = (t_first + spec.boost[0], *spec.boost[1:])
+      if v.lane_change or v.boost:
+        self._scripted.append(v)
+      return v
+
+    ego = vehicle(staging.ego, True)
+    keep = [
+      v
+      for v in self.vehicles[1:]
+      if v.route[v.idx] not in staging.clear_elements
+      and not any(f in staging.clear_elements for f in v.route[v.idx : v.idx + 2])
+    ]
+    actors = [vehicle(spec, False) for spec in staging.actors]
+    self.ego = ego
+    self.vehicles = [ego, *actors, *keep]
+    self.pedestrians = [
+      p
+      for p in self.pedestrians
+      if p.path is not None or p.crosswalk not in staging.clear_crosswalks
+    ]
+    tracks = [a.track for a in actors]
+    for spec in staging.pedestrians:
+      p = _Pedestrian(
+        track=_token(rng), height=spec.height, u=spec.u0, speed=spec.speed, stepout=spec
+      )
+      p.t0 = t_first + spec.t0
+      p.direction = 1.0 if spec.u1 >= spec.u0 else -1.0
+      self.pedestrians.append(p)
+      tracks.append(p.track)
+      for lf, (s, u) in spec.lanes.items():
+        self._stepout_lanes.setdefault(lf, []).append((s, u, p))
+    self.statics += [(_token(rng), *obj) for obj in staging.statics]
+    self.staged_tracks = tuple(tracks)
+
+  def _run_scripts(self) -> None:
+    """Lane changes and speed-ups of staged vehicles at their times."""
+    for v in self._scripted:
+      if v.boost and self.t >= v.boost[0]:
+        v.speed_factor, v.a_max = v.boost[1], v.boost[2]
+        v.boost = ()
+      if not v.lane_change:
+        continue
+      t0, t1, target, offset = v.lane_change
+      if self.t < t0:
+        continue
+      if v.route[v.idx] != target[0] and v.lateral == 0.0:
+        # Switch onto the target lane at the same fraction of the lane (parallel lanes only).
+        source, dest = self.world.elements[v.route[v.idx]], self.world.elements[target[0]]
+        if source.is_connector or source.group_fid != dest.group_fid:
+          v.lane_change = ()
+          continue
+        v.s = v.s * dest.length / source.length
+        v.route, v.idx = list(target), 0
+        v.lateral = offset
+      p = min(1.0, (self.t - t0) / (t1 - t0))
+      v.lateral = offset * 0.5 * (1.0 + np.cos(np.pi * p))
+      v.lateral_rate = -offset * 0.5 * np.pi / (t1 - t0) * np.sin(np.pi * p)
+      if p >= 1.0:
+        v.lateral, v.lateral_rate, v.lane_change = 0.0, 0.0, ()
+
   # ---- dynamics -----------------------------------------------------------------------------
 
   def _occupancy(self) -> dict:
@@ -501,6 +691,9 @@ class Simulation:
         if base + s1 + v.rear > 0.0 and base + s0 - v.front > -0.5:
           if self._crosswalk_blocked(k, u, e.width / 2.0):
             obstacles.append((base + s0 - 1.5 - v.front, 0.0))
+      for s_p, u_lane, p in self._stepout_lanes.get(fid, ()):
+        if base + s_p + v.rear > 0.0 and abs(p.u - u_lane) < e.width / 2.0 + 1.0:
+          obstacles.append((base + s_p - 1.0 - v.front, 0.0))
       base += e.length
       j += 1
     a = v.a_max * (1.0 - (v.v / v0) ** 4)
@@ -516,6 +709,10 @@ class Simulation:
   def _step_pedestrians(self) -> None:
     w = self.world
     for p in self.pedestrians:
+      if p.stepout is not None:
+        if self.t >= p.t0 and p.direction * (p.stepout.u1 - p.u) > 0.0:
+          p.u += p.direction * p.speed * DT
+        continue
       if p.path is not None:
         p.s += p.direction * p.speed * DT
         if p.s < 0.0 or p.s > p.cum[-1]:
@@ -553,9 +750,13 @@ class Simulation:
 
   def step(self) -> None:
     """Advances the world by one 10 Hz step."""
+    if self._scripted:
+      self._run_scripts()
     occ = self._occupancy()
     accels = [self._acceleration(v, occ) for v in self.vehicles]
     for v, a in zip(self.vehicles, accels, strict=True):
+      if self.t < v.hold_until:
+        continue
       v_new = max(0.0, v.v + a * DT)
       v.a = (v_new - v.v) / DT
       ds = 0.5 * (v.v + v_new) * DT
@@ -577,7 +778,11 @@ class Simulation:
 
   def _pose(self, v: _Vehicle) -> tuple[float, float, float]:
     e = self.world.elements[v.route[v.idx]]
-    return geo.pose_at(e.centerline, e.cum, v.s)
+    x, y, yaw = geo.pose_at(e.centerline, e.cum, v.s)
+    if v.lateral:
+      x, y = x - np.sin(yaw) * v.lateral, y + np.cos(yaw) * v.lateral
+      yaw = float(geo.wrap_angle(yaw + np.arctan2(v.lateral_rate, max(v.v, 1.0))))
+    return x, y, yaw
 
   def _ego_command(self) -> np.ndarray:
     ego = self.ego
@@ -605,7 +810,13 @@ class Simulation:
       names.append("vehicle")
       tracks.append(v.track)
     for p in self.pedestrians:
-      if p.path is not None:
+      if p.stepout is not None:
+        st = p.stepout
+        x, y = st.base[0] + p.u * st.normal[0], st.base[1] + p.u * st.normal[1]
+        yaw = float(np.arctan2(st.normal[1], st.normal[0]) + (0.0 if p.direction > 0 else np.pi))
+        walking = self.t >= p.t0 and p.direction * (st.u1 - p.u) > 0.0
+        speed = p.speed if walking else 0.0
+      elif p.path is not None:
         x, y, yaw = geo.pose_at(p.path, p.cum, p.s)
         yaw = yaw if p.direction > 0 else yaw + np.pi
         speed = p.speed
@@ -660,6 +871,7 @@ def simulate(
   num_frames: int,
   time_offset_s: float,
   wobble: EgoWobble | None = None,
+  staging: Staging | None = None,
 ) -> Trace:
   """Simulates one log and samples it at 2 Hz.
 
@@ -670,12 +882,13 @@ def simulate(
     num_frames: number of 2 Hz frames.
     time_offset_s: world clock at the first frame.
     wobble: the logged ego's offset from its lane centre (None: exactly on it).
+    staging: a staged event (None: the random traffic only).
 
   Returns:
     The trace: per-frame states and the ego route's roadblock ids.
   """
   duration = (num_frames - 1) * DT * STEPS_PER_FRAME
-  sim = Simulation(world, rng, config, time_offset_s, duration, wobble)
+  sim = Simulation(world, rng, config, time_offset_s, duration, wobble, staging)
   for _ in range(int(round(config.warmup_s / DT))):
     sim.step()
   first_idx = sim.ego.idx
@@ -697,7 +910,12 @@ def simulate(
     g = world.elements[f].group_fid
     if not roadblocks or roadblocks[-1] != g:
       roadblocks.append(g)
-  return Trace(frames=frames, route_roadblocks=roadblocks, ego_route=list(route))
+  return Trace(
+    frames=frames,
+    route_roadblocks=roadblocks,
+    ego_route=list(route),
+    staged_tracks=sim.staged_tracks,
+  )
 
 
 __all__ = [
@@ -708,6 +926,9 @@ __all__ = [
   "YELLOW",
   "EgoWobble",
   "FrameState",
+  "StagedPedestrian",
+  "StagedVehicle",
+  "Staging",
   "Trace",
   "simulate",
 ]
