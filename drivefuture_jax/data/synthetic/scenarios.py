@@ -13,6 +13,9 @@ does not show it yet; a planner that only reacts to what it sees gets them wrong
   the merge first; the ego has to yield.
 - `default`: today's random world, unchanged.
 
+The labelled tokens of a log are the 6 frames before the event (fewer in short logs): each has
+the event and at least 1 s of the ego's response in its 4 s future.
+
 A family builds a `traffic.Staging` (the ego, the actors, what to clear around them) and the log's
 world clock; the generator simulates it and keeps it only if `check` finds the event in the
 trace (the actor does what it should, the ego responds, nobody collides), drawing again from the
@@ -43,7 +46,8 @@ LABELS_FILE = "scenario_labels.json"
 LABELS_FORMAT = "drivefuture_jax/scenario_labels/v1"
 FUTURE_FRAMES = 8  # NAVSIM's 4 s trajectory horizon at 2 Hz
 FIRST_TOKEN = 3  # a token needs 3 history frames before it
-EVENT_FRAMES = (9, 11)  # event frame range: 6 to 8 tokens have it in their future
+RESPONSE_FRAMES = 2  # a labelled token's future holds at least 1 s of the response to the event
+EVENT_FRAMES = (9, 11)  # event frame range: 6 tokens are labelled (5 in 18-frame logs)
 TRIES = 24  # stagings drawn per log before giving up
 EGO_FRONT = traffic.EGO_REAR_AXLE_TO_CENTER + traffic.EGO_LENGTH / 2.0
 FRAME_S = traffic.DT * traffic.STEPS_PER_FRAME
@@ -94,7 +98,9 @@ def event_frame_range(num_frames: int) -> tuple[int, int]:
 
 
 def labelled_frames(event_frame: int, num_frames: int) -> range:
-  """Frames whose token has the event in its 4 s future (event in (k, k + 8]), history allowing.
+  """Frames whose token has the event, and 1 s of the response, in its 4 s future.
+
+  That is the frames k with the event in (k, k + 8 - RESPONSE_FRAMES], history allowing.
 
   Args:
     event_frame: the frame at which the event starts.
@@ -104,7 +110,8 @@ def labelled_frames(event_frame: int, num_frames: int) -> range:
     The frame indices (the future of each lies inside the log).
   """
   return range(
-    max(FIRST_TOKEN, event_frame - FUTURE_FRAMES), min(event_frame, num_frames - FUTURE_FRAMES)
+    max(FIRST_TOKEN, event_frame - FUTURE_FRAMES + RESPONSE_FRAMES),
+    min(event_frame, num_frames - FUTURE_FRAMES),
   )
 
 
