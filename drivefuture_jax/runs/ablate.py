@@ -20,7 +20,9 @@ The table gives, per row and split, EPDMS and every sub-metric as the mean over 
 token means, a 95 % bootstrap interval over seeds and tokens (`metrics.intervals`), and the
 paired difference to the reference row (`full` when present). Two-stage splits report NAVSIM's
 two-stage aggregate per seed, with an interval over seeds only (the aggregate is not a token
-mean).
+mean). A world generated with `--scenarios` (its `scenario_labels.json` in OPENSCENE_DATA_ROOT)
+adds, per token-mean split, the score of each scenario family's tokens (`scenario_<family>`
+columns in table.csv, a "by scenario family" table in table.md).
 """
 
 from __future__ import annotations
@@ -39,7 +41,9 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from drivefuture_jax.data.errors import NavsimDataError
+from drivefuture_jax.data.paths import NavsimPaths
 from drivefuture_jax.data.splits import resolve_split
+from drivefuture_jax.data.synthetic.scenarios import ScenarioLabels, read_labels
 from drivefuture_jax.metrics.intervals import Interval, bootstrap_interval, paired_difference
 from drivefuture_jax.metrics.pdm.split_scoring import COLUMNS, METRICS
 from drivefuture_jax.runs.configs import apply_overrides, load_config, split_overrides
@@ -143,6 +147,7 @@ class Sweep:
   out: pathlib.Path
   metric: str = "epdms"
   workers: int = 1
+  labels_root: pathlib.Path | None = None  # scenario labels' folder (default OPENSCENE_DATA_ROOT)
 
   def train_dir(self, row: str, seed: int) -> pathlib.Path:
     return self.out / "train" / training_key(ROWS[row]) / f"seed{seed}"
@@ -203,14 +208,37 @@ def _read_scores(path: pathlib.Path, columns: Sequence[str]) -> dict[str, dict[s
   }
 
 
-def cell_values(sweep: Sweep, row: str, split: str, column: str) -> np.ndarray:
-  """(S, N) per-token values of one row and split, tokens in the reference order."""
+def token_values(sweep: Sweep, row: str, split: str, column: str) -> tuple[list, np.ndarray]:
+  """The tokens (sorted, as the first seed scored them) and their (S, N) values."""
   columns = COLUMNS[METRICS[sweep.metric]]
   per_seed = [
     _read_scores(sweep.eval_dir(row, s, split) / "scores.csv", columns) for s in sweep.seeds
   ]
   tokens = sorted(per_seed[0])
-  return np.array([[scores.get(t, {}).get(column, np.nan) for t in tokens] for scores in per_seed])
+  values = [[scores.get(t, {}).get(column, np.nan) for t in tokens] for scores in per_seed]
+  return tokens, np.array(values).reshape(len(per_seed), len(tokens))
+
+
+def cell_values(sweep: Sweep, row: str, split: str, column: str) -> np.ndarray:
+  """(S, N) per-token values of one row and split, tokens in the reference order."""
+  return token_values(sweep, row, split, column)[1]
+
+
+def scenario_labels(sweep: Sweep) -> ScenarioLabels | None:
+  """The world's scenario labels, or None for a world generated without `--scenarios`."""
+  root = sweep.labels_root or NavsimPaths.from_env().openscene_data_root
+  return None if root is None else read_labels(root, required=False)
+
+
+def family_scores(sweep: Sweep, row: str, split: str, labels: ScenarioLabels) -> dict:
+  """Family -> (interval of the score over seeds and the family's tokens, token count)."""
+  tokens, score = token_values(sweep, row, split, "score")
+  out = {}
+  for family in dict.fromkeys((*labels.families, *sorted(set(labels.tokens.values())))):
+    mine = [i for i, t in enumerate(tokens) if labels.tokens.get(t) == family]
+    if mine:
+      out[family] = (bootstrap_interval(score[:, mine]), len(mine))
+  return out
 
 
 def _two_stage(split: str) -> bool:
@@ -231,6 +259,7 @@ def table_rows(sweep: Sweep) -> list[dict]:
   """One dict per (split, row): score and sub-metric intervals, paired difference to `full`."""
   columns = COLUMNS[METRICS[sweep.metric]]
   reference = REFERENCE if REFERENCE in sweep.rows else sweep.rows[0]
+  labels = scenario_labels(sweep)
   out = []
   for split in sweep.splits:
     two_stage = _two_stage(split)
@@ -257,6 +286,9 @@ def table_rows(sweep: Sweep) -> list[dict]:
         )
         if np.isfinite(values).any(axis=1).all():
           entry[c] = bootstrap_interval(values)
+      entry["families"] = (
+        family_scores(sweep, name, split, labels) if labels and not two_stage else {}
+      )
       out.append(entry)
   return out
 
@@ -302,13 +334,16 @@ def write_table(sweep: Sweep) -> pathlib.Path:
       cells += [f"{100 * r[c].mean:.1f}" if c in r else "-" for c in subs]
       lines.append(f"| {r['row']} | " + " | ".join(cells) + f" | {ROWS[r['row']].about} |")
     lines.append("")
+    lines += _family_lines(split, [r for r in rows if r["split"] == split], metric_name)
   (sweep.out / "table.md").write_text("\n".join(lines))
+  families = list(dict.fromkeys(f for r in rows for f in r["families"]))
   with open(sweep.out / "table.csv", "w", newline="") as f:
     writer = csv.writer(f)
     writer.writerow(
       ["split", "row", "seeds", "tokens", "score", "score_low", "score_high"]
       + ["diff", "diff_low", "diff_high"]
       + [x for c in subs for x in (c, f"{c}_low", f"{c}_high")]
+      + [f"scenario_{f}{x}" for f in families for x in ("", "_low", "_high", "_tokens")]
     )
     for r in rows:
       d: Interval | None = r["diff"]
@@ -317,9 +352,35 @@ def write_table(sweep: Sweep) -> pathlib.Path:
         + [r["score"].mean, r["score"].low, r["score"].high]
         + ([d.mean, d.low, d.high] if d else ["", "", ""])
         + [x for c in subs for x in ((r[c].mean, r[c].low, r[c].high) if c in r else ("",) * 3)]
+        + [x for f in families for x in _family_cells(r["families"].get(f))]
       )
   _plot(rows, sweep.out / "epdms.png", metric_name)
   return sweep.out / "table.md"
+
+
+def _family_cells(cell) -> tuple:
+  if cell is None:
+    return ("",) * 4
+  interval, n = cell
+  return interval.mean, interval.low, interval.high, n
+
+
+def _family_lines(split: str, rows: list[dict], metric_name: str) -> list[str]:
+  """table.md's per-family table of a split (none without scenario labels)."""
+  families = list(dict.fromkeys(f for r in rows for f in r["families"]))
+  if not families:
+    return []
+  counts = {f: next(r["families"][f][1] for r in rows if f in r["families"]) for f in families}
+  lines = [
+    f"### {split} by scenario family ({metric_name} of each family's tokens)",
+    "",
+    "| row | " + " | ".join(f"{f} ({counts[f]} tokens)" for f in families) + " |",
+    "|---|" + "---|" * len(families),
+  ]
+  for r in rows:
+    cells = [r["families"][f][0].format() if f in r["families"] else "-" for f in families]
+    lines.append(f"| {r['row']} | " + " | ".join(cells) + " |")
+  return [*lines, ""]
 
 
 def _plot(rows: list[dict], path: pathlib.Path, metric_name: str) -> None:

@@ -6,6 +6,7 @@ import json
 import numpy as np
 import pytest
 
+from drivefuture_jax.data.synthetic import scenarios
 from drivefuture_jax.metrics.intervals import bootstrap_interval, paired_difference
 from drivefuture_jax.runs import ablate
 from drivefuture_jax.runs.configs import load_config
@@ -74,3 +75,44 @@ def test_sweep_trains_once_per_training_resumes_and_writes_the_table(
   ablate.run_sweep(sweep, progress=False)
   summary = json.loads((sweep.eval_dir("no_pfg", 0, "synthetic_test") / "summary.json").read_text())
   assert np.isfinite(summary["score"])
+
+
+def test_table_scores_each_scenario_family_on_its_tokens(tmp_path):
+  scores = {  # hand-made per-token scores of two rows, one seed
+    "full": {"t0": 0.9, "t1": 0.7, "t2": 0.2, "t3": 0.4, "t4": 1.0, "t5": 0.5},
+    "no_wm": {"t0": 0.5, "t1": 0.3, "t2": 0.6, "t3": 0.6, "t4": 1.0, "t5": 0.1},
+  }
+  for row, per_token in scores.items():
+    folder = tmp_path / "eval" / row / "seed0" / "synthetic_test"
+    folder.mkdir(parents=True)
+    lines = ["token,valid,score"] + [f"{t},True,{v}" for t, v in per_token.items()]
+    (folder / "scores.csv").write_text("\n".join(lines) + "\n")
+  labels = {"t0": "lead_brake", "t1": "lead_brake", "t2": "cut_in", "t3": "cut_in", "t4": "default"}
+  scenarios.write_labels(tmp_path / "data", ("lead_brake", "cut_in", "default"), {}, labels)
+  sweep = ablate.Sweep(
+    config=load_config(TINY_CONFIG),
+    rows=("full", "no_wm"),
+    seeds=(0,),
+    splits=("synthetic_test",),
+    out=tmp_path,
+    labels_root=tmp_path / "data",
+  )
+  ablate.write_table(sweep)
+  with open(tmp_path / "table.csv") as f:
+    rows = {r["row"]: r for r in csv.DictReader(f)}
+  expect = {"full": (0.8, 0.3, 1.0), "no_wm": (0.4, 0.6, 1.0)}
+  for row, (lead, cut, default) in expect.items():
+    r = rows[row]
+    assert float(r["scenario_lead_brake"]) == pytest.approx(lead)
+    assert float(r["scenario_cut_in"]) == pytest.approx(cut)
+    assert float(r["scenario_default"]) == pytest.approx(default)
+    assert (r["scenario_lead_brake_tokens"], r["scenario_cut_in_tokens"]) == ("2", "2")
+    assert float(r["score"]) == pytest.approx(np.mean(list(scores[row].values())))  # t5 too
+  text = (tmp_path / "table.md").read_text()
+  assert "### synthetic_test by scenario family" in text
+  assert "| lead_brake (2 tokens) | cut_in (2 tokens) | default (1 tokens) |" in text
+  assert "| no_wm | 40.0 [" in text and "| 60.0 [" in text
+  # a world without labels: no family columns
+  (tmp_path / "data" / scenarios.LABELS_FILE).unlink()
+  ablate.write_table(sweep)
+  assert "scenario_" not in (tmp_path / "table.csv").read_text()
