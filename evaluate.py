@@ -5,6 +5,7 @@
   python evaluate.py --split synthetic_test --baseline constant_velocity --config configs/demo.py
   python evaluate.py --split synthetic_test --workdir RUN --scorer SCORER_RUN
       [--scorer-candidates proposals|proposals+vocab]
+  python evaluate.py --split synthetic_test --scorer SCORER_RUN    (the scorer alone)
   python evaluate.py --split SPLIT --predictions FILE --metric {pdms,epdms} --output DIR
 
 SPLIT is a split name, or a path to a split YAML: ours (drivefuture_jax/splits/), one flat file with
@@ -16,7 +17,9 @@ $NAVSIM_EXP_ROOT/evaluations/<baseline>/<split>_<metric>).
 `--scorer SCORER_RUN` (a `train.py --config configs/scorer_demo.py` run) picks each scene's
 trajectory with the learned GTRS-Dense scorer instead of the medoid; proposals.npz then keeps
 every proposal's selection score, and the default --output is
-<workdir>/eval/<split>_<metric>_scorer_<scorer folder name>_<candidates>.
+<workdir>/eval/<split>_<metric>_scorer_<scorer folder name>_<candidates>. `--scorer` without
+--workdir/--checkpoint evaluates the scorer alone, GTRS-Dense as a planner: each scene's best
+inference-vocabulary entry (candidates "vocab"), output <scorer run>/eval/<split>_<metric>_vocab.
 `--config FILE[:variant]` and `--config.a.b=value` overrides work as in train.py (a trained run's
 own config.json is the default). Reads OPENSCENE_DATA_ROOT, NUPLAN_MAPS_ROOT and NAVSIM_EXP_ROOT.
 """
@@ -46,7 +49,7 @@ from drivefuture_jax.runs.configs import (
 )
 from drivefuture_jax.runs.evaluation import BASELINES, evaluate_planner
 from drivefuture_jax.runs.restore import resolve_checkpoint
-from drivefuture_jax.runs.scorer_training import default_candidates
+from drivefuture_jax.runs.scorer_training import default_candidates, scorer_run_config
 from drivefuture_jax.scorer.select import CANDIDATES
 from drivefuture_jax.training.checkpointing import CheckpointError
 from drivefuture_jax.training.compile_cache import enable_compilation_cache
@@ -100,13 +103,16 @@ def build_parser() -> argparse.ArgumentParser:
   model.add_argument("--batch-size", type=int, default=8, help="scenes per sampler call")
   model.add_argument("--num-plots", type=int, default=4, help="BEV plots to write")
   model.add_argument(
-    "--scorer", type=Path, help="scorer run: select with the learned scorer, not the medoid"
+    "--scorer",
+    type=Path,
+    help="scorer run: select with the learned scorer, not the medoid; alone: plan with it",
   )
   model.add_argument(
     "--scorer-candidates",
     choices=CANDIDATES,
     default=None,
-    help="what the scorer picks among (default: the scorer run's scorer.candidates)",
+    help="what the scorer picks among (default: the scorer run's scorer.candidates; 'vocab' "
+    "without a planner)",
   )
   return parser
 
@@ -115,6 +121,10 @@ def _config(args, overrides):
   """--config FILE, else the run's config.json, else configs/navtrain.py; then the overrides."""
   if args.config is not None:
     return load_config(args.config, overrides)
+  if args.scorer is not None and args.workdir is None and args.checkpoint is None:
+    config = scorer_run_config(args.scorer)  # the scorer alone: its own data settings
+    apply_overrides(config, overrides)
+    return config
   if args.workdir is not None or args.checkpoint is not None:
     config = load_run_config(resolve_checkpoint(args.workdir, args.checkpoint)[0])
     # Sampler settings are inference-only: those added since the run was trained take their
@@ -174,6 +184,8 @@ def _run_planner(args, overrides) -> dict:
   if output is None:
     if args.baseline:
       output = NavsimPaths.from_env().require_exp() / "evaluations" / args.baseline / name
+    elif scorer is not None and args.workdir is None and args.checkpoint is None:
+      output = scorer / "eval" / f"{name}_vocab"
     else:
       if scorer is not None:
         chosen = candidates or default_candidates(scorer)
@@ -210,13 +222,19 @@ def main(argv: list[str] | None = None) -> int:
   if rest:
     parser.error(f"unrecognized arguments: {' '.join(rest)}")
   sources = [s for s in ("predictions", "workdir", "checkpoint", "baseline") if getattr(args, s)]
-  if len(sources) != 1 and not (set(sources) == {"workdir", "checkpoint"}):
-    parser.error("give exactly one of --predictions, --workdir/--checkpoint, --baseline")
+  alone = args.scorer is not None and not sources
+  if len(sources) != 1 and not (set(sources) == {"workdir", "checkpoint"}) and not alone:
+    parser.error(
+      "give exactly one of --predictions, --workdir/--checkpoint, --baseline (or --scorer alone)"
+    )
   if args.predictions is not None and args.output is None:
     parser.error("--predictions needs --output DIR")
-  if (args.scorer or args.scorer_candidates) and not (args.workdir or args.checkpoint):
+  if args.scorer and (args.predictions or args.baseline):
+    parser.error("--scorer selects among a trained planner's proposals, or plans alone")
+  if alone and args.scorer_candidates not in (None, "vocab"):
     parser.error(
-      "--scorer selects among a trained planner's proposals: give --workdir/--checkpoint"
+      f"--scorer-candidates {args.scorer_candidates} chooses among a planner's proposals: give "
+      "--workdir/--checkpoint (the scorer alone takes 'vocab')"
     )
   if args.scorer_candidates and not args.scorer:
     parser.error("--scorer-candidates needs --scorer SCORER_RUN")

@@ -190,6 +190,28 @@ def scorer_selection(scorer: LoadedScorer, candidates: str):
   return lambda images, status, proposals: run(scorer.params, images, status, proposals, vocabulary)
 
 
+def scorer_planner(scorer: LoadedScorer):
+  """`plan_batch` of the scorer alone (candidates "vocab"): GTRS-Dense as a planner.
+
+  No proposal generator: each scene's trajectory is the inference-vocabulary entry with the
+  best selection score; it is also the scene's only "proposal" in proposals.npz.
+  """
+  if scorer.vocabulary is None:
+    raise ValueError(
+      f"scorer run {scorer.workdir}: no inference vocabulary to choose from "
+      "(scorer.inference_vocab_size=0); the scorer alone needs one"
+    )
+  pick = scorer_selection(scorer, "vocab")
+
+  def plan_batch(batch):
+    images = batch["images"]
+    none = jnp.zeros((images.shape[0], 0, 8, 3), jnp.float32)
+    scored = pick(images, batch["status"], none)
+    return scored.trajectory[:, None], scored.trajectory
+
+  return plan_batch
+
+
 def baseline_planner(name: str):
   def plan_batch(batch):
     host = {
@@ -239,9 +261,10 @@ def evaluate_planner(
     progress: progress bars.
     team: submission metadata (team_name, authors, email, institution, country).
     scorer: a scorer run (`train.py --config configs/scorer_demo.py`) that selects among the
-      proposals instead of the medoid (`model_planner`); model planners only.
-    scorer_candidates: "proposals" or "proposals+vocab"; default the scorer run's
-      `scorer.candidates`.
+      proposals instead of the medoid (`model_planner`); without workdir and checkpoint, the
+      scorer alone plans over its inference vocabulary (`scorer_planner`).
+    scorer_candidates: "proposals", "proposals+vocab" or "vocab"; default the scorer run's
+      `scorer.candidates` with a model, "vocab" (the only choice) without one.
 
   Returns:
     The summary (also in summary.json), with "planner" and "outputs" added.
@@ -255,6 +278,23 @@ def evaluate_planner(
     if scorer is not None:
       raise ValueError("a scorer selects among a model's proposals: pass --workdir, not --baseline")
     plan_batch, planner = baseline_planner(baseline), f"baseline:{baseline}"
+  elif scorer is not None and workdir is None and checkpoint is None:
+    scorer_run = load_trained_scorer(scorer)
+    check_scorer_inputs(scorer_run, config)
+    candidates = scorer_candidates or "vocab"
+    if candidates != "vocab":
+      raise ValueError(
+        f"scorer candidates {candidates!r} choose among a planner's proposals: give the planner "
+        "(--workdir/--checkpoint), or candidates 'vocab' for the scorer alone"
+      )
+    plan_batch = scorer_planner(scorer_run)
+    selection = {"run": scorer_run.identity, "candidates": candidates}
+    summary_scorer = {
+      **selection,
+      "workdir": str(scorer_run.workdir.resolve()),
+      "step": scorer_run.step,
+    }
+    planner = f"scorer:{scorer_run.workdir.resolve()} step {scorer_run.step}"
   else:
     loaded = load_trained_model(workdir, checkpoint, config)
     if scorer is not None:
@@ -262,6 +302,11 @@ def evaluate_planner(
       check_scorer_inputs(scorer_run, config)
       candidates = scorer_candidates or scorer_run.settings.candidates
       check_candidates(candidates)
+      if candidates == "vocab":
+        raise ValueError(
+          "scorer candidates 'vocab' ignore the planner's proposals: leave out "
+          "--workdir/--checkpoint to evaluate the scorer alone"
+        )
       selection = {"run": scorer_run.identity, "candidates": candidates}
       summary_scorer = {
         **selection,
@@ -283,7 +328,7 @@ def evaluate_planner(
   identity = {
     "planner": planner,
     "split": str(split),
-    "sampler": config.sampler.to_dict() if baseline is None else None,
+    "sampler": config.sampler.to_dict() if baseline is None and candidates != "vocab" else None,
     "seed": int(config.seed),
   }
   if selection is not None:

@@ -14,7 +14,9 @@ The selection score of a candidate (GTRS's `eval_dp_proposals`) is
 the softmax taken over every scored candidate. GTRS scores the vocabulary and the proposals
 together (one self-attention over all of them) and takes the argmax over both
 ("proposals+vocab"); the paper's algorithm takes it over the proposals only ("proposals"). The
-candidate axis is laid out [V vocabulary entries, P proposals] in both cases.
+candidate axis is laid out [V vocabulary entries, P proposals] in both cases. "vocab" is the
+scorer alone as a planner (GTRS-Dense without a proposal generator): the argmax over the
+vocabulary, with no proposals (P = 0).
 
 Everything here is jit-compatible; `candidates` and `num_vocab` are static.
 
@@ -36,8 +38,8 @@ from drivefuture_jax.geometry import principal_value
 from drivefuture_jax.scorer import IMITATION, METRICS
 
 Array = jax.Array
-Candidates = Literal["proposals", "proposals+vocab"]
-CANDIDATES = ("proposals", "proposals+vocab")
+Candidates = Literal["proposals", "proposals+vocab", "vocab"]
+CANDIDATES = ("proposals", "proposals+vocab", "vocab")
 
 STEPS_PER_POSE = 5
 """10 Hz samples per 2 Hz pose interval (0.5 s / 0.1 s)."""
@@ -158,18 +160,22 @@ def select(scores: Array, *, num_vocab: int, candidates: Candidates) -> Array:
   Args:
     scores: (B, K) selection scores, K = V + P laid out [vocabulary, proposals].
     num_vocab: V (0 when only proposals were scored); static.
-    candidates: "proposals" (argmax over the P proposals, the paper's algorithm) or
-      "proposals+vocab" (over all K, as GTRS); static.
+    candidates: "proposals" (argmax over the P proposals, the paper's algorithm),
+      "proposals+vocab" (over all K, as GTRS) or "vocab" (over the V vocabulary entries);
+      static.
 
   Returns:
-    (B,) int32 index into the K axis (>= V for "proposals"); the proposal index is
-    `index - num_vocab`.
+    (B,) int32 index into the K axis (>= V for "proposals", < V for "vocab"); the proposal
+    index is `index - num_vocab`.
   """
   check_candidates(candidates)
-  if not 0 <= num_vocab < scores.shape[-1]:
-    raise ValueError(
-      f"num_vocab={num_vocab} leaves no proposal among {scores.shape[-1]} candidates"
-    )
+  k = scores.shape[-1]
+  if candidates == "vocab":
+    if not 0 < num_vocab <= k:
+      raise ValueError(f'candidates="vocab" needs vocabulary entries, got num_vocab={num_vocab}')
+    return jnp.argmax(scores[..., :num_vocab], axis=-1).astype(jnp.int32)
+  if not 0 <= num_vocab < k:
+    raise ValueError(f"num_vocab={num_vocab} leaves no proposal among {k} candidates")
   if candidates == "proposals":
     return (jnp.argmax(scores[..., num_vocab:], axis=-1) + num_vocab).astype(jnp.int32)
   return jnp.argmax(scores, axis=-1).astype(jnp.int32)
@@ -228,9 +234,9 @@ def score_proposals(
     model: a `scorer.model.ScorerModel` (merge its graphdef and params inside jit).
     images: (B, F, V, H, W, 3) uint8 panoramas, as the feature cache stores them.
     status: (B, 8) driving command, velocity, acceleration.
-    proposals: (B, P, 8, 3) local poses at 2 Hz.
+    proposals: (B, P, 8, 3) local poses at 2 Hz (P = 0 for "vocab").
     vocabulary: (V, 40, 3) vocabulary scored with the proposals (GTRS scores both), or None.
-    candidates: "proposals" or "proposals+vocab" (static).
+    candidates: "proposals", "proposals+vocab" or "vocab" (static).
     weights: the selection score's weights.
 
   Returns:
@@ -248,15 +254,20 @@ def score_proposals(
     cand = jnp.concatenate(
       [jnp.broadcast_to(vocabulary, (b, *vocabulary.shape)), proposals_10hz], axis=1
     )
-  if candidates == "proposals+vocab" and num_vocab == 0:
-    raise ValueError('candidates="proposals+vocab" needs a vocabulary to score with the proposals')
+  if candidates != "proposals" and num_vocab == 0:
+    raise ValueError(f"candidates={candidates!r} needs a vocabulary (the scorer run's)")
   logits = model(images, status, cand)
   scores = selection_score(logits, weights)
   index = select(scores, num_vocab=num_vocab, candidates=candidates)
   chosen_10hz = gather_candidates(cand, index)
   proposal_index = jnp.where(index >= num_vocab, index - num_vocab, -1)
-  chosen_proposal = gather_candidates(proposals, jnp.maximum(proposal_index, 0))
-  trajectory = jnp.where((proposal_index >= 0)[:, None, None], chosen_proposal, to_2hz(chosen_10hz))
+  if proposals.shape[1]:
+    chosen_proposal = gather_candidates(proposals, jnp.maximum(proposal_index, 0))
+    trajectory = jnp.where(
+      (proposal_index >= 0)[:, None, None], chosen_proposal, to_2hz(chosen_10hz)
+    )
+  else:
+    trajectory = to_2hz(chosen_10hz)
   return ProposalScores(
     scores=scores,
     probabilities={k: jax.nn.sigmoid(logits[k]) for k in METRICS},

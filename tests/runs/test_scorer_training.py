@@ -23,7 +23,7 @@ from drivefuture_jax.runs.scorer_training import (
   train_scorer_run,
 )
 from drivefuture_jax.runs.training import train_on
-from drivefuture_jax.scorer.select import score_proposals
+from drivefuture_jax.scorer.select import POSES_2HZ, score_proposals
 from drivefuture_jax.scorer.targets import TargetStore
 from drivefuture_jax.scorer.vocab import load_vocabulary
 from drivefuture_jax.training.checkpointing import CheckpointError
@@ -173,6 +173,35 @@ def test_evaluation_selects_with_the_scorer(scorer_run, planner_run, tmp_path):
   shutil.copytree(scorer_dir, other)
   with pytest.raises(ValueError, match="another evaluation"):
     evaluate_planner(config, "synthetic_test", out, scorer=other, **kw)
+
+
+def test_scorer_alone_plans_with_its_vocabulary(scorer_run, planner_run, tmp_path, capsys):
+  """`evaluate.py --scorer RUN` without a planner: each scene's best vocabulary entry."""
+  scorer_dir, _ = scorer_run
+  planner_dir, _ = planner_run
+  out = tmp_path / "alone"
+  args = ["--split", "synthetic_test", "--no-progress", "--num-plots", "0", "--workers", "1"]
+  assert evaluate.main([*args, "--scorer", str(scorer_dir), "--output", str(out)]) == 0
+  summary = json.loads((out / "summary.json").read_text())
+  assert summary["scorer"]["candidates"] == "vocab" and summary["valid"] == summary["tokens"] > 0
+  assert summary["planner"].startswith("scorer:")
+  planned = np.load(out / "proposals.npz")
+  loaded = load_trained_scorer(scorer_dir)
+  vocab_2hz = np.asarray(loaded.vocabulary.poses)[:, POSES_2HZ]
+  # every selected trajectory is an entry of the inference vocabulary, at 2 Hz
+  dist = np.abs(planned["selected"][:, None] - vocab_2hz[None]).max(axis=(2, 3))
+  assert np.all(dist.min(axis=1) < 1e-5)
+  np.testing.assert_array_equal(planned["proposals"][:, 0], planned["selected"])
+  capsys.readouterr()
+  # the planner's choices are refused without a planner, and "vocab" with one
+  with pytest.raises(SystemExit):
+    evaluate.main([*args, "--scorer", str(scorer_dir), "--scorer-candidates", "proposals"])
+  assert "chooses among a planner's proposals" in capsys.readouterr().err
+  code = evaluate.main(
+    [*args, "--scorer", str(scorer_dir), "--workdir", str(planner_dir)]
+    + ["--scorer-candidates", "vocab", "--output", str(tmp_path / "x")]
+  )
+  assert code == 2 and "evaluate the scorer alone" in capsys.readouterr().err
 
 
 def test_scorer_errors_name_the_problem(scorer_run, planner_run, tmp_path):

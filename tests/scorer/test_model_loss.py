@@ -98,6 +98,13 @@ def test_score_proposals_picks_a_proposal_and_keeps_every_score(tiny_scorer):
   both = run(params, images, status, proposals, candidates="proposals+vocab")
   np.testing.assert_array_equal(both.index, np.argmax(both.scores, 1))
   np.testing.assert_allclose(both.scores, out.scores, atol=1e-5)
+  # The scorer alone: no proposals, the chosen vocabulary entry at 2 Hz.
+  alone = run(params, images, status, proposals[:, :0], candidates="vocab")
+  assert alone.scores.shape == (2, 7) and np.all(np.asarray(alone.proposal_index) == -1)
+  np.testing.assert_array_equal(alone.index, np.argmax(alone.scores, 1))
+  np.testing.assert_allclose(
+    alone.trajectory, np.asarray(vocab)[np.asarray(alone.index)][:, select.POSES_2HZ], atol=1e-6
+  )
 
 
 def test_loss_of_uninformed_logits_is_hand_computable():

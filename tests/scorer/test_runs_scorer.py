@@ -49,7 +49,7 @@ def test_demo_config_is_cpu_sized_and_on_the_demo_data():
 
 def test_bad_fields_name_the_section():
   c = _config("scorer_demo")
-  c.scorer.candidates = "vocab"
+  c.scorer.candidates = "everything"
   with pytest.raises(ValueError, match="proposals\\+vocab"):
     runs_scorer.candidates(c)
   c = _config("scorer_demo")

@@ -74,9 +74,21 @@ def test_proposals_only_never_picks_a_vocabulary_entry():
   np.testing.assert_array_equal(both, scores.argmax(1))
   assert np.all(both < 10)
   with pytest.raises(ValueError, match="proposals\\+vocab"):
-    select.select(jnp.asarray(scores), num_vocab=10, candidates="vocab")
+    select.select(jnp.asarray(scores), num_vocab=10, candidates="all")
   with pytest.raises(ValueError, match="leaves no proposal"):
     select.select(jnp.asarray(scores), num_vocab=14, candidates="proposals")
+
+
+def test_vocabulary_alone_picks_among_the_vocabulary():
+  rng = np.random.default_rng(1)
+  scores = rng.normal(size=(32, 10 + 4)).astype(np.float32)
+  scores[:, 10:] += 100.0  # the proposals always score higher, and are not candidates
+  idx = np.asarray(select.select(jnp.asarray(scores), num_vocab=10, candidates="vocab"))
+  np.testing.assert_array_equal(idx, scores[:, :10].argmax(1))
+  alone = np.asarray(select.select(jnp.asarray(scores[:, :10]), num_vocab=10, candidates="vocab"))
+  np.testing.assert_array_equal(alone, idx)
+  with pytest.raises(ValueError, match="needs vocabulary entries"):
+    select.select(jnp.asarray(scores), num_vocab=0, candidates="vocab")
 
 
 def test_select_is_jitted_once_per_layout():
