@@ -18,6 +18,10 @@ def get_config() -> ml_collections.ConfigDict:
   m.backbone = paper.BACKBONE  # vovnet99 (V2-99) | resnet34 | tiny
   m.backbone_width = 32  # only for the tiny CNN
   m.backbone_norm = "frozen_bn"  # frozen_bn (affine Params) | group_norm
+  # Pretrained trunk, a torch.save file read without torch (models/pretrained.py): DD3D's
+  # dd3d_det_final.pth for vovnet99, timm's resnet34 or ese_vovnet99b weights; "" = random init.
+  m.backbone_weights = ""
+  m.backbone_weights_format = "auto"  # auto | timm | dd3d (DD3D/vovnet-detectron2 names, BGR)
   m.image_size = paper.IMAGE_SIZE  # (H, W) of each stitched panorama
   m.num_frames = paper.NUM_FRAMES  # t and t - 0.5 s
   m.num_views = paper.NUM_VIEWS  # front (L0, F0, R0) and rear (L2, B0, R2) panoramas

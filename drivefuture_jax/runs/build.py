@@ -3,7 +3,8 @@
 Each function maps one section of a `get_config()` config (configs/navtrain.py) to the frozen
 settings a library layer takes:
 
-  model      -> `model_kwargs` (DriveFuture's keyword arguments), `build_model`
+  model      -> `model_kwargs` (DriveFuture's keyword arguments), `build_model`,
+                `backbone_weights` (the pretrained trunk file and its format)
   diffusion  -> `diffusion_schedule` (DDPMSchedule)
   sampler    -> `sampler_config` (SamplerConfig with its PFGSchedule and Stepper)
   train      -> `loss_config` (LossConfig), `train_settings` (TrainSettings, OptimizerSettings)
@@ -24,7 +25,7 @@ from drivefuture_jax.data.features import FeatureSettings
 from drivefuture_jax.diffusion.guidance import PFGSchedule
 from drivefuture_jax.diffusion.sampler import SamplerConfig, stepper_from_name
 from drivefuture_jax.diffusion.schedules import DDPMSchedule
-from drivefuture_jax.models import drivefuture
+from drivefuture_jax.models import drivefuture, pretrained
 from drivefuture_jax.training.loop import TrainSettings
 from drivefuture_jax.training.loss import LossConfig, check_future_supervision
 from drivefuture_jax.training.optimizer import OptimizerSettings
@@ -71,6 +72,19 @@ def model_kwargs(config: ml_collections.ConfigDict) -> dict[str, Any]:
     use_interact=bool(m.use_interact),
     dtype=DTYPES[m.dtype],
   )
+
+
+def backbone_weights(config: ml_collections.ConfigDict) -> tuple[str, str] | None:
+  """(path, format) of `model.backbone_weights`, None when it is "" (or an older config's)."""
+  path = config.model.get("backbone_weights", "")
+  if not path:
+    return None
+  fmt = config.model.get("backbone_weights_format", "auto")
+  if fmt not in pretrained.FORMATS:
+    raise ValueError(
+      f"model.backbone_weights_format must be one of {pretrained.FORMATS}, got {fmt!r}"
+    )
+  return str(path), fmt
 
 
 def build_model(config: ml_collections.ConfigDict, *, seed: int | None = None):

@@ -8,6 +8,7 @@ builds the model, objective, schedule and loop settings from the config (`runs.b
 from __future__ import annotations
 
 import copy
+import json
 import os
 import pathlib
 
@@ -18,6 +19,7 @@ from flax import nnx
 from drivefuture_jax.data import pipeline
 from drivefuture_jax.data.cache import FeatureCache
 from drivefuture_jax.data.stats import resolve_stats
+from drivefuture_jax.models.pretrained import load_backbone_weights
 from drivefuture_jax.runs import build
 from drivefuture_jax.runs.cache import open_feature_cache
 from drivefuture_jax.runs.restore import (
@@ -131,6 +133,8 @@ def train_on(
   (split "val" in metrics.jsonl and TensorBoard). A new run with `train.init_from` starts
   from that run's parameters where they match (`runs.restore.warm_start_params`), with a fresh
   optimizer; the table of copied and new arrays is printed and kept in warm_start.json.
+  `model.backbone_weights` loads a pretrained trunk into the new model first (its table is
+  printed and kept in backbone_weights.json).
   """
   workdir = pathlib.Path(workdir)
   val_data = None
@@ -140,7 +144,16 @@ def train_on(
 
   def init_model():
     model = build.build_model(config)
-    if not config.train.init_from or has_checkpoint(workdir):
+    if has_checkpoint(workdir):
+      return model
+    weights = build.backbone_weights(config)
+    if weights is not None:  # pretrained trunk: after init, before a warm start
+      loaded = load_backbone_weights(model.encoder.backbone, weights[0], weights[1])
+      if jax.process_index() == 0:
+        workdir.mkdir(parents=True, exist_ok=True)
+        (workdir / "backbone_weights.json").write_text(json.dumps(loaded.to_dict(), indent=2))
+        print(loaded.table(), flush=True)
+    if not config.train.init_from:
       return model
     graphdef, params = nnx.split(model)
     params, report = warm_start_params(params, config.train.init_from)
