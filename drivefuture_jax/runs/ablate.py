@@ -19,10 +19,11 @@ on a GPU or across hosts (training uses every device; see README).
 The table gives, per row and split, EPDMS and every sub-metric as the mean over seeds of the
 token means, a 95 % bootstrap interval over seeds and tokens (`metrics.intervals`), and the
 paired difference to the reference row (`full` when present). Two-stage splits report NAVSIM's
-two-stage aggregate per seed, with an interval over seeds only (the aggregate is not a token
-mean). A world generated with `--scenarios` (its `scenario_labels.json` in OPENSCENE_DATA_ROOT)
-adds, per token-mean split, the score of each scenario family's tokens (`scenario_<family>`
-columns in table.csv, a "by scenario family" table in table.md).
+two-stage aggregate, the mean over the split's groups of each group's G (stage-1 score times the
+weighted stage-2 scores), with the interval over seeds and groups. A world generated with
+`--scenarios` (its `scenario_labels.json` in OPENSCENE_DATA_ROOT) adds, per token-mean split,
+the score of each scenario family's tokens (`scenario_<family>` columns in table.csv, a "by
+scenario family" table in table.md).
 """
 
 from __future__ import annotations
@@ -42,10 +43,9 @@ from matplotlib.figure import Figure
 
 from drivefuture_jax.data.errors import NavsimDataError
 from drivefuture_jax.data.paths import NavsimPaths
-from drivefuture_jax.data.splits import resolve_split
 from drivefuture_jax.data.synthetic.scenarios import ScenarioLabels, read_labels
 from drivefuture_jax.metrics.intervals import Interval, bootstrap_interval, paired_difference
-from drivefuture_jax.metrics.pdm.split_scoring import COLUMNS, METRICS
+from drivefuture_jax.metrics.pdm.split_scoring import COLUMNS, METRICS, unit_scores
 from drivefuture_jax.runs.configs import apply_overrides, load_config, split_overrides
 from drivefuture_jax.runs.evaluation import evaluate_planner
 from drivefuture_jax.runs.training import train
@@ -241,18 +241,20 @@ def family_scores(sweep: Sweep, row: str, split: str, labels: ScenarioLabels) ->
   return out
 
 
-def _two_stage(split: str) -> bool:
-  return resolve_split(split).two_stage_mapping is not None
+def _two_stage(sweep: Sweep, row: str, split: str) -> bool:
+  """Whether the split was scored two-stage (its evaluation's summary.json says)."""
+  summary = json.loads((sweep.eval_dir(row, sweep.seeds[0], split) / "summary.json").read_text())
+  return "two_stage" in summary
 
 
-def _summary_scores(sweep: Sweep, row: str, split: str, column: str = "score") -> np.ndarray:
-  """(S, 1) NAVSIM's two-stage aggregate of `column` per seed (summary.json's combined stage)."""
-  values = []
-  for s in sweep.seeds:
-    summary = json.loads((sweep.eval_dir(row, s, split) / "summary.json").read_text())
-    value = summary.get("two_stage", {}).get("combined", {}).get(column)
-    values.append([np.nan if value is None else float(value)])
-  return np.array(values)
+def _group_scores(sweep: Sweep, row: str, split: str, column: str = "score") -> np.ndarray:
+  """(S, G) the two-stage groups' G values of `column` per seed (their mean is NAVSIM's
+  two-stage aggregate), groups in the first seed's order."""
+  per_seed = [unit_scores(sweep.eval_dir(row, s, split), column) for s in sweep.seeds]
+  groups = list(per_seed[0])
+  return np.array([[u.get(g, np.nan) for g in groups] for u in per_seed]).reshape(
+    len(per_seed), len(groups)
+  )
 
 
 def table_rows(sweep: Sweep) -> list[dict]:
@@ -262,27 +264,23 @@ def table_rows(sweep: Sweep) -> list[dict]:
   labels = scenario_labels(sweep)
   out = []
   for split in sweep.splits:
-    two_stage = _two_stage(split)
-    ref = _summary_scores(sweep, reference, split) if two_stage else None
+    two_stage = _two_stage(sweep, reference, split)
+    ref = _group_scores(sweep, reference, split) if two_stage else None
     if not two_stage:
       ref = cell_values(sweep, reference, split, "score")
     for name in sweep.rows:
       entry = {"split": pathlib.Path(split).stem, "row": name, "two_stage": two_stage}
       score = (
-        _summary_scores(sweep, name, split)
-        if two_stage
-        else cell_values(sweep, name, split, "score")
+        _group_scores(sweep, name, split) if two_stage else cell_values(sweep, name, split, "score")
       )
       entry["score"] = bootstrap_interval(score)
       entry["diff"] = paired_difference(score, ref) if name != reference else None
-      entry["tokens"] = score.shape[1] if not two_stage else None
+      entry["tokens"] = score.shape[1]
       for c in columns:
         if c == "score":
           continue
         values = (
-          _summary_scores(sweep, name, split, c)
-          if two_stage
-          else cell_values(sweep, name, split, c)
+          _group_scores(sweep, name, split, c) if two_stage else cell_values(sweep, name, split, c)
         )
         if np.isfinite(values).any(axis=1).all():
           entry[c] = bootstrap_interval(values)
@@ -319,7 +317,7 @@ def write_table(sweep: Sweep) -> pathlib.Path:
     "",
     f"{metric_name} and sub-metrics x 100: mean over seeds of the token means, [95 % bootstrap "
     f"interval over seeds and tokens]; Δ: paired difference to `{reference}`. Two-stage splits: "
-    "NAVSIM's aggregate per seed, interval over seeds.",
+    "NAVSIM's aggregate (the mean of the groups' G), interval over seeds and groups.",
     "",
   ]
   for split in dict.fromkeys(r["split"] for r in rows):
@@ -340,7 +338,7 @@ def write_table(sweep: Sweep) -> pathlib.Path:
   with open(sweep.out / "table.csv", "w", newline="") as f:
     writer = csv.writer(f)
     writer.writerow(
-      ["split", "row", "seeds", "tokens", "score", "score_low", "score_high"]
+      ["split", "row", "seeds", "units", "score", "score_low", "score_high"]
       + ["diff", "diff_low", "diff_high"]
       + [x for c in subs for x in (c, f"{c}_low", f"{c}_high")]
       + [f"scenario_{f}{x}" for f in families for x in ("", "_low", "_high", "_tokens")]
@@ -348,7 +346,7 @@ def write_table(sweep: Sweep) -> pathlib.Path:
     for r in rows:
       d: Interval | None = r["diff"]
       writer.writerow(
-        [r["split"], r["row"], seeds, r["tokens"] or ""]
+        [r["split"], r["row"], seeds, r["tokens"]]
         + [r["score"].mean, r["score"].low, r["score"].high]
         + ([d.mean, d.low, d.high] if d else ["", "", ""])
         + [x for c in subs for x in ((r[c].mean, r[c].low, r[c].high) if c in r else ("",) * 3)]

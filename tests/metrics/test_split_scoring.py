@@ -220,6 +220,12 @@ def test_cli_end_to_end_and_resume(world, test_split, tmp_path, monkeypatch):
   assert set(summary["metric_cache"]) == {"root", "built", "reused", "rebuilt_stale"}
   # EC pairs each token with the previous frame of its log: only a log's first token lacks it.
   assert sum(r["two_frame_extended_comfort"] == "" for r in rows) == 1
+  # One-stage units are the valid tokens, and their mean is the reported score.
+  units = split_scoring.unit_scores(out)
+  assert sorted(units) == sorted(loader.tokens)
+  assert np.mean(list(units.values())) == pytest.approx(summary["score"], rel=1e-12)
+  with pytest.raises(FileNotFoundError, match="evaluate into"):
+    split_scoring.unit_scores(tmp_path / "nothing")
 
   # Interrupt: keep half the rows (the last one torn), mark a kept row, and run again.
   keep = rows[: len(rows) // 2]
@@ -421,6 +427,7 @@ def test_two_stage_aggregation_by_hand():
   assert agg["combined"]["score"] == pytest.approx((g_now + g_prev) / 2, rel=1e-12)
   assert agg["stage_one"]["score"] == pytest.approx(0.7)
   assert agg["groups"] == 1 and not agg["skipped_groups"]
+  assert agg["group_values"] == {"o": agg["combined"]}
   del rows["q2"]
   assert aggregate.two_stage_scores(rows, mapping, ["score"])["groups"] == 0
 
@@ -463,6 +470,10 @@ def test_two_stage_split_end_to_end(world, tmp_path):
       total += float(by_token[s1]["score"]) * float(w @ [float(by_token[t]["score"]) for t in s2])
     vals.append(total / 2)
   assert summary["score"] == pytest.approx(np.mean(vals), rel=1e-9)
+  # The groups are the units of the score's interval, keyed by their stage-1 token.
+  units = split_scoring.unit_scores(tmp_path)
+  assert list(units) == [g.original_token for g in split.two_stage_mapping.groups]
+  np.testing.assert_allclose(list(units.values()), vals, rtol=1e-9)
 
 
 def test_pre_fix_filter_and_given_ec_change_only_what_they_should(world, test_split):

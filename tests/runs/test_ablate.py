@@ -87,6 +87,7 @@ def test_table_scores_each_scenario_family_on_its_tokens(tmp_path):
     folder.mkdir(parents=True)
     lines = ["token,valid,score"] + [f"{t},True,{v}" for t, v in per_token.items()]
     (folder / "scores.csv").write_text("\n".join(lines) + "\n")
+    (folder / "summary.json").write_text(json.dumps({"score": np.mean(list(per_token.values()))}))
   labels = {"t0": "lead_brake", "t1": "lead_brake", "t2": "cut_in", "t3": "cut_in", "t4": "default"}
   scenarios.write_labels(tmp_path / "data", ("lead_brake", "cut_in", "default"), {}, labels)
   sweep = ablate.Sweep(
@@ -116,3 +117,37 @@ def test_table_scores_each_scenario_family_on_its_tokens(tmp_path):
   (tmp_path / "data" / scenarios.LABELS_FILE).unlink()
   ablate.write_table(sweep)
   assert "scenario_" not in (tmp_path / "table.csv").read_text()
+
+
+def test_two_stage_intervals_resample_seeds_and_groups(tmp_path):
+  """A two-stage cell: NAVSIM's aggregate is the groups' mean; the interval resamples groups."""
+  rng = np.random.default_rng(0)
+  split = "synthetic_hard_two_stage"
+  values = {row: rng.uniform(0, 1, (2, 5)) for row in ("full", "no_pfg")}  # 2 seeds x 5 groups
+  for row, v in values.items():
+    for seed in range(2):
+      folder = tmp_path / "eval" / row / f"seed{seed}" / split
+      folder.mkdir(parents=True)
+      groups = {f"g{i}": {"score": float(v[seed, i])} for i in range(5)}
+      summary = {"score": float(v[seed].mean()), "two_stage": {"group_values": groups}}
+      (folder / "summary.json").write_text(json.dumps(summary))
+  sweep = ablate.Sweep(
+    config=load_config(TINY_CONFIG),
+    rows=("full", "no_pfg"),
+    seeds=(0, 1),
+    splits=(split,),
+    out=tmp_path,
+    labels_root=tmp_path / "no_labels",
+  )
+  ablate.write_table(sweep)
+  with open(tmp_path / "table.csv") as f:
+    rows = {r["row"]: r for r in csv.DictReader(f)}
+  assert rows["full"]["units"] == "5"
+  full = bootstrap_interval(values["full"])
+  assert float(rows["full"]["score"]) == pytest.approx(values["full"].mean())
+  assert (float(rows["full"]["score_low"]), float(rows["full"]["score_high"])) == pytest.approx(
+    (full.low, full.high)
+  )
+  assert full.low < full.mean < full.high
+  diff = paired_difference(values["no_pfg"], values["full"])
+  assert float(rows["no_pfg"]["diff_high"]) == pytest.approx(diff.high)

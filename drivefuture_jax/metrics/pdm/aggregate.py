@@ -76,10 +76,13 @@ def two_stage_scores(
 
   Returns:
     dict with `combined`, `stage_one`, `stage_two` (column -> mean; `score` of combined is the
-    two-stage EPDMS), `groups` (groups used) and `skipped_groups` (token -> why a group was left
-    out: a missing or invalid token).
+    two-stage EPDMS), `group_values` (stage-1 original token -> column -> the group's G, whose
+    mean over groups is `combined`: the units a confidence interval resamples), `groups`
+    (groups used) and `skipped_groups` (token -> why a group was left out: a missing or invalid
+    token).
   """
   combined, stage_one, stage_two = [], [], []
+  group_values = {}
   skipped = {}
   for g in mapping.groups:
     needed = [g.original_token, g.previous_token] + [t for p in g.synthetic_pairs for t in p]
@@ -107,12 +110,14 @@ def two_stage_scores(
     combined.append(
       {c: 0.5 * sum(a * b for a, b in (per["now"][c], per["prev"][c])) for c in columns}
     )
+    group_values[g.original_token] = combined[-1]
     stage_one.append({c: 0.5 * (per["now"][c][0] + per["prev"][c][0]) for c in columns})
     stage_two.append({c: 0.5 * (per["now"][c][1] + per["prev"][c][1]) for c in columns})
   return {
     "combined": column_means(combined, columns),
     "stage_one": column_means(stage_one, columns),
     "stage_two": column_means(stage_two, columns),
+    "group_values": group_values,
     "groups": len(combined),
     "skipped_groups": skipped,
   }

@@ -282,6 +282,42 @@ class ScoreFile:
     self._f.close()
 
 
+def unit_scores(output_dir: str | os.PathLike, column: str = "score") -> dict[str, float]:
+  """The values whose mean is an evaluation's reported `column`, by unit (token or group).
+
+  The units a confidence interval resamples: the valid tokens of scores.csv (the split's mean
+  is their mean), or for a two-stage split the groups of summary.json (NAVSIM's two-stage
+  aggregate is the mean of the groups' G, `aggregate.two_stage_scores`), keyed by the stage-1
+  original token. NaN where a unit has no value (a weightless EC).
+
+  Args:
+    output_dir: an evaluation folder (score_predictions' output_dir: summary.json, scores.csv).
+    column: a score column.
+
+  Returns:
+    unit -> value.
+
+  Raises:
+    FileNotFoundError: naming the folder when it holds no finished evaluation.
+  """
+  output_dir = Path(output_dir)
+  summary_path = output_dir / "summary.json"
+  if not summary_path.is_file():
+    raise FileNotFoundError(f"{summary_path} does not exist: evaluate into {output_dir} first")
+  summary = json.loads(summary_path.read_text())
+  if "two_stage" in summary:
+    groups = summary["two_stage"].get("group_values")
+    if groups is None:
+      raise ValueError(
+        f"{summary_path} has no two-stage group values (written by an older version): delete "
+        f"{output_dir / 'summary.json'} and rerun the evaluation, which reuses its scores"
+      )
+    return {t: np.nan if g.get(column) is None else float(g[column]) for t, g in groups.items()}
+  with open(output_dir / "scores.csv", newline="") as f:
+    rows = [r for r in csv.DictReader(f) if r.get("valid") == "True"]
+  return {r["token"]: float(r[column]) if r.get(column) else np.nan for r in rows}
+
+
 def _format_row(row: dict) -> dict:
   out = {}
   for k, v in row.items():
@@ -500,6 +536,10 @@ def _summary(rows, tokens, coverage, version, metric, split, mapping) -> dict:
     out["two_stage"] = {
       k: ({c: aggregate.finite_or_none(v) for c, v in agg[k].items()})
       for k in ("combined", "stage_one", "stage_two")
+    }
+    out["two_stage"]["group_values"] = {
+      t: {c: aggregate.finite_or_none(v) for c, v in g.items()}
+      for t, g in agg["group_values"].items()
     }
     out["two_stage"]["groups"] = agg["groups"]
     out["two_stage"]["skipped_groups"] = agg["skipped_groups"]
