@@ -294,14 +294,16 @@ def idm_arrays(
     meets = geometry.boxes_intersect(corners[:, None], corners[None, :])
     meets_ego = geometry.boxes_intersect(corners, ego_box[None])
   kept: list[int] = []
+  rails = {}  # lane id -> (IDM path, its length): vehicles on one lane share them
   for a, (i, box, lid, s, v) in enumerate(snaps):
     if meets_ego[a] or meets[a, kept].any():
       continue
     kept.append(a)
-    path = idm_path(lane_paths[lid])
-    path_list[i] = path
+    if lid not in rails:
+      path = idm_path(lane_paths[lid])
+      rails[lid] = (path, float(_arc(path[:, :2])[-1]))
+    path_list[i], length[i] = rails[lid]
     mode[i] = MODE_IDM
-    length[i] = float(_arc(path[:, :2])[-1])
     progress[i] = s
     snapped[i] = box
     speed[i] = v
