@@ -1,6 +1,6 @@
 """The end-to-end demo on the synthetic world: generate, train, evaluate, report.
 
-  python -m drivefuture_jax.runs.demo --out runs/demo [--logs 8] [--epochs 60]
+  python -m drivefuture_jax.runs.demo --out runs/demo [--logs 8] [--epochs 60] [--scorer]
 
 Steps (each skipped when its output exists, so a rerun continues):
   1. a synthetic world in NAVSIM's formats under OUT/world (logs, sensor blobs, maps, splits);
@@ -9,6 +9,13 @@ Steps (each skipped when its output exists, so a rerun continues):
   3. evaluation on synthetic_test: DriveFuture with PFG, the same model with PFG off, and the
      constant-velocity, kinematic and human baselines -> OUT/eval/<name>;
   4. OUT/report.md with the score table, the training curve, the guidance schedule and BEV plots.
+With `--scorer` (a second, longer command; the steps above are reused when done), also:
+  5. the demo-size GTRS-Dense scorer (configs/scorer_demo.py) trained on the world -> OUT/scorer;
+  6. on synthetic_test and synthetic_hard_two_stage: DriveFuture with the medoid, DriveFuture with
+     the scorer over its proposals (the paper's algorithm), over proposals and vocabulary (GTRS's),
+     and the scorer alone over its vocabulary -> OUT/eval_scorer/<split>/<name>;
+  7. a "learned scorer" section in report.md: EPDMS with 95 % bootstrap intervals (over tokens;
+     over the two-stage groups for the two-stage split) and the paired difference to the medoid.
 """
 
 from __future__ import annotations
@@ -19,13 +26,17 @@ import os
 import pathlib
 import time
 
+import numpy as np
 from matplotlib.figure import Figure
 
 from drivefuture_jax import viz
 from drivefuture_jax.data.synthetic import generate
+from drivefuture_jax.metrics.intervals import bootstrap_interval, paired_difference
+from drivefuture_jax.metrics.pdm.split_scoring import unit_scores
 from drivefuture_jax.runs import build
 from drivefuture_jax.runs.configs import apply_overrides, load_config, load_run_config
 from drivefuture_jax.runs.evaluation import evaluate_planner
+from drivefuture_jax.runs.scorer_training import train_scorer_run
 from drivefuture_jax.runs.training import train
 from drivefuture_jax.training.compile_cache import enable_compilation_cache
 from drivefuture_jax.training.logging import read_metrics
@@ -48,8 +59,25 @@ def _log(msg: str) -> None:
   print(f"[demo {time.strftime('%H:%M:%S')}] {msg}", flush=True)
 
 
-def run_demo(out: pathlib.Path, *, logs: int, epochs: int, seed: int, overrides=()) -> pathlib.Path:
-  """Runs every step and returns the report's path."""
+SCORER_SPLITS = ("synthetic_test", "synthetic_hard_two_stage")
+# (name in the report, folder, scorer candidates or None for the medoid, with the planner)
+SCORER_ARMS = (
+  ("DriveFuture, medoid", "medoid", None, True),
+  ("DriveFuture + scorer over its proposals", "scorer_proposals", "proposals", True),
+  (
+    "DriveFuture + scorer over proposals and vocabulary",
+    "scorer_proposals_vocab",
+    "proposals+vocab",
+    True,
+  ),
+  ("scorer alone, over its vocabulary", "scorer_vocab", "vocab", False),
+)
+
+
+def run_demo(
+  out: pathlib.Path, *, logs: int, epochs: int, seed: int, overrides=(), scorer: bool = False
+) -> pathlib.Path:
+  """Runs every step (with `scorer`, the learned-scorer steps too) and returns the report."""
   out = out.resolve()
   world = out / "world"
   enable_compilation_cache()
@@ -91,16 +119,80 @@ def run_demo(out: pathlib.Path, *, logs: int, epochs: int, seed: int, overrides=
       summaries[name] = evaluate_planner(
         config, "synthetic_test", out / "eval" / slug, baseline=run["baseline"], num_plots=0
       )
+  comparison = run_scorer_comparison(out, workdir) if scorer else None
   _log("4/4 writing the report")
-  report = write_report(out, summaries, workdir, config, seconds=time.perf_counter() - t0)
+  report = write_report(
+    out, summaries, workdir, config, seconds=time.perf_counter() - t0, scorer=comparison
+  )
   _log(f"done in {time.perf_counter() - t0:.0f} s: {report}")
   return report
 
 
+def run_scorer_comparison(out: pathlib.Path, workdir: pathlib.Path) -> dict:
+  """Trains the demo scorer and evaluates the four arms of `SCORER_ARMS` on `SCORER_SPLITS`.
+
+  Returns:
+    split -> arm folder -> evaluation folder (each with summary.json and scores.csv).
+  """
+  scorer_dir = out / "scorer"
+  _log(f"scorer 1/2: training configs/scorer_demo.py in {scorer_dir}")
+  train_scorer_run(load_config("configs/scorer_demo.py"), scorer_dir)
+  folders = {}
+  for split in SCORER_SPLITS:
+    folders[split] = {}
+    for name, folder, candidates, with_planner in SCORER_ARMS:
+      dest = out / "eval_scorer" / split / folder
+      folders[split][folder] = dest
+      if (dest / "summary.json").exists():
+        continue
+      _log(f"scorer 2/2: {name} on {split}")
+      kw = dict(num_plots=0, scorer=scorer_dir if candidates else None)
+      if candidates:
+        kw["scorer_candidates"] = candidates
+      if with_planner:
+        evaluate_planner(load_run_config(workdir), split, dest, workdir=workdir, **kw)
+      else:
+        evaluate_planner(load_run_config(scorer_dir), split, dest, **kw)
+  return folders
+
+
+def scorer_table(folders: dict) -> list[str]:
+  """report.md lines: each arm's EPDMS per split with its interval and the paired difference
+  to the medoid (over the units both scored: tokens, or the two-stage groups)."""
+  lines = [
+    "## Learned scorer (GTRS-Dense)",
+    "",
+    "EPDMS x 100 [95 % bootstrap interval]; Δ: paired difference to DriveFuture with the "
+    "medoid. synthetic_test: over tokens; synthetic_hard_two_stage: NAVSIM's two-stage "
+    "aggregate, over its groups. Scorer `configs/scorer_demo.py`, trained on synthetic_train.",
+    "",
+    "| planner | " + " | ".join(f"{s} | Δ" for s in folders) + " |",
+    "|---|" + "---|---|" * len(folders),
+  ]
+  for name, folder, _, _ in SCORER_ARMS:
+    cells = []
+    for arms in folders.values():
+      units, medoid = unit_scores(arms[folder]), unit_scores(arms["medoid"])
+      shared = sorted(set(units) & set(medoid))
+      values = np.array([[units[u] for u in shared]])
+      reference = np.array([[medoid[u] for u in shared]])
+      cells.append(bootstrap_interval(values).format())
+      cells.append("-" if folder == "medoid" else paired_difference(values, reference).format())
+    lines.append(f"| {name} | " + " | ".join(cells) + " |")
+  return [*lines, ""]
+
+
 def write_report(
-  out: pathlib.Path, summaries: dict, workdir: pathlib.Path, config, *, seconds: float
+  out: pathlib.Path,
+  summaries: dict,
+  workdir: pathlib.Path,
+  config,
+  *,
+  seconds: float,
+  scorer: dict | None = None,
 ) -> pathlib.Path:
-  """report.md: the score table, the training curve, the guidance schedule and BEV plots."""
+  """report.md: the score table, the training curve, the guidance schedule and BEV plots (and,
+  given the scorer comparison's folders, its table)."""
   figs = out / "figures"
   figs.mkdir(parents=True, exist_ok=True)
   records = read_metrics(workdir)
@@ -131,6 +223,8 @@ def write_report(
     means = s.get("means", {})
     cells = [f"{100 * means[k]:.1f}" if k in means else "-" for k, _ in COLUMNS]
     lines.append(f"| {name} | {s['valid']}/{s['tokens']} | " + " | ".join(cells) + " |")
+  if scorer:
+    lines += ["", *scorer_table(scorer)]
   lines += [
     "",
     "![training](figures/training.png)",
@@ -160,9 +254,21 @@ def main(argv=None) -> int:
   ap.add_argument("--logs", type=int, default=8, help="train + test logs of the world")
   ap.add_argument("--epochs", type=int, default=60)
   ap.add_argument("--seed", type=int, default=0)
+  ap.add_argument(
+    "--scorer",
+    action="store_true",
+    help="also train the demo GTRS-Dense scorer and compare its selections (longer)",
+  )
   ap.add_argument("overrides", nargs="*", help="config overrides a.b=value")
   args = ap.parse_args(argv)
-  run_demo(args.out, logs=args.logs, epochs=args.epochs, seed=args.seed, overrides=args.overrides)
+  run_demo(
+    args.out,
+    logs=args.logs,
+    epochs=args.epochs,
+    seed=args.seed,
+    overrides=args.overrides,
+    scorer=args.scorer,
+  )
   return 0
 
 
