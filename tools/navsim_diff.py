@@ -16,7 +16,7 @@ dependencies; NAVSIM itself is never part of this project: install it yourself f
 repositories (autonomousvision/navsim with motional/nuplan-devkit) and point the flags at it.
 
 `--keep-fixtures DIR` copies the worlds without sensor blobs, the trajectory sets and the official
-CSVs into DIR: tests/metrics/test_navsim_fixtures.py holds our scorer to them without NAVSIM.
+CSVs into DIR: tests/metrics/pdm/test_navsim_fixtures.py holds our scorer to them without NAVSIM.
 
 Equal means: every sub-score equal (within 1e-6 for EP, scores and EC), NaN equal to NaN.
 

@@ -1,1 +1,1 @@
-"""Tests of the PDM scorer and the submission writer."""
+"""Tests of the metrics layer: intervals and submissions here, the PDM scorer in pdm/."""

@@ -227,3 +227,24 @@ def test_written_with_navsim_installed_too(tmp_path, monkeypatch):
   modules = {m for m, _ in pickle_globals(path.read_bytes())}
   assert modules <= ALLOWED_MODULES, modules
   np.testing.assert_array_equal(sub["predictions"][0]["0" * 16].poses, _poses().astype(np.float32))
+
+
+def test_submission_v1_and_v2_unpickle_as_navsim_classes(tmp_path):
+  team = {k: "x" for k in submission.TEAM_FIELDS}
+  poses = toy_scene.constant_velocity_poses(5.0)
+  p1 = tmp_path / "v1.pkl"
+  submission.write_submission(p1, team=team, predictions={"tok": poses})
+  p2 = tmp_path / "v2.pkl"
+  submission.write_submission(
+    p2, team=team, first_stage_predictions={"a": poses}, second_stage_predictions={"b" * 17: poses}
+  )
+  got = submission.read_submission_poses(p2)
+  np.testing.assert_allclose(got["second_stage_predictions"][0]["b" * 17], poses, rtol=1e-6)
+  with open(p1, "rb") as f:
+    raw = f.read()
+  assert b"navsim.common.dataclasses" in raw and b"TrajectorySampling" in raw
+  with submission._trajectory_classes():
+    sub = pickle.loads(raw)
+  traj = sub["predictions"][0]["tok"]
+  assert type(traj).__module__ == "navsim.common.dataclasses"
+  assert traj.trajectory_sampling.num_poses == 8 and traj.poses.dtype == np.float32

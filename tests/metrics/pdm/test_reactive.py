@@ -21,7 +21,7 @@ from drivefuture_jax.metrics.pdm import (
 )
 from drivefuture_jax.metrics.pdm.simulation import PACIFICA
 from drivefuture_jax.metrics.pdm.toy_scene import constant_velocity_poses as cv
-from tests.metrics.reactive_reference import (
+from tests.metrics.pdm.reactive_reference import (
   idm_speed,
   sequential_numpy,
   shapely_reference,

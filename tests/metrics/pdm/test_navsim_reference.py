@@ -18,7 +18,7 @@ from shapely.geometry import box
 
 from drivefuture_jax.metrics.pdm import cache_builder, scorer, simulation, toy_scene
 from drivefuture_jax.metrics.pdm.cache_builder import MapPolygon
-from tests.metrics import navsim_reference as ref
+from tests.metrics.pdm import navsim_reference as ref
 
 DISCRETE = (
   "no_at_fault_collisions",

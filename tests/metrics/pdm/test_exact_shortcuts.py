@@ -16,10 +16,8 @@ from drivefuture_jax.metrics.pdm import (
   geometry,
   pdm_closed,
   reactive,
-  submetrics,
   toy_scene,
 )
-from drivefuture_jax.metrics.pdm.simulation import PACIFICA
 
 
 def _polylines(rng, count):
@@ -159,58 +157,3 @@ def test_lead_search_projections_equal_full_paths(red_light):
     np.testing.assert_array_equal(got, expect)
   assert pairs > 50
   assert any(line is not full for line, full in zip(gen._cut_lines, gen.linestrings, strict=True))
-
-
-def _dense_contacts(ego, agents, origin, vehicle=PACIFICA):
-  """The collision prefilter without the (step, agent) pruning: every triple in float32."""
-  _, p, n = ego.shape
-  a = agents.shape[-1]
-  ex = (ego[0].T - origin[0]).astype(np.float32)[:, None, :]
-  ey = (ego[1].T - origin[1]).astype(np.float32)[:, None, :]
-  qx = (agents[0] - origin[0]).astype(np.float32)[:, :, None]
-  qy = (agents[1] - origin[1]).astype(np.float32)[:, :, None]
-  reach = (agents[2] + (0.5 * np.hypot(vehicle.length, vehicle.width) + 1e-2)) ** 2
-  d2 = (ex - qx) ** 2 + (ey - qy) ** 2
-  flat = np.flatnonzero(d2 <= reach.astype(np.float32)[:, :, None])
-  fa, ip = np.divmod(flat, p)
-  it = fa // a
-  ia = fa - it * a
-  e = ego[:, ip, it]
-  q = agents[:, it, ia]
-  hit = geometry.oriented_boxes_intersect(
-    q[0] - e[0], q[1] - e[1], e[2], e[3], vehicle.length / 2, vehicle.width / 2, *q[3:]
-  )
-  return ip[hit], it[hit], ia[hit]
-
-
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_box_contacts_equal_dense_prefilter(seed):
-  rng = np.random.default_rng(seed)
-  p, s, a = 37, 23, 19
-  origin = rng.uniform(-1e5, 1e5, 2)
-  heading = rng.uniform(-np.pi, np.pi, (p, s))
-  ego = np.stack(
-    [
-      origin[0] + rng.uniform(-30, 30, (p, s)),
-      origin[1] + rng.uniform(-10, 10, (p, s)),
-      np.cos(heading),
-      np.sin(heading),
-    ]
-  )
-  ego[0, rng.random((p, s)) < 0.2] = np.nan  # steps not to test
-  ego[0, :, 3] = np.nan  # a step without any centre
-  boxes = np.concatenate(
-    [
-      origin + rng.uniform(-40, 40, (s, a, 2)),
-      rng.uniform(-np.pi, np.pi, (s, a, 1)),
-      rng.uniform(0.5, 12, (s, a, 2)),
-    ],
-    -1,
-  )
-  valid = rng.random((s, a)) < 0.8
-  agents = submetrics._agent_pack(boxes, valid)
-  got = submetrics._box_contacts(ego, agents, origin)
-  expect = _dense_contacts(ego, agents, origin)
-  assert len(expect[0]) > 0
-  for g, e in zip(got, expect, strict=True):
-    np.testing.assert_array_equal(g, e)

@@ -1,8 +1,5 @@
-"""Metric caches from the synthetic world, scoring given trajectories, the command line, and the
-two-stage aggregation.
-
-One tiny synthetic world (2 logs + 1 hard log, small images) is generated per module.
-"""
+"""Scoring given trajectories on the synthetic world (conftest.py's session fixtures), the
+command line, and two-stage splits end to end."""
 
 import csv
 import json
@@ -11,79 +8,17 @@ import numpy as np
 import pytest
 
 import evaluate as evaluate_cli
-from drivefuture_jax.data.maps import get_map
-from drivefuture_jax.data.paths import NavsimPaths
-from drivefuture_jax.data.splits import TwoStageGroup, TwoStageMapping, resolve_split
-from drivefuture_jax.data.synthetic import generate
+from drivefuture_jax.data.splits import resolve_split
 from drivefuture_jax.metrics import submission
-from drivefuture_jax.metrics.pdm import (
-  aggregate,
-  cache_builder,
-  route,
-  scene_inputs,
-  split_caches,
-  split_scoring,
-)
 from drivefuture_jax.metrics.pdm import scorer as pdm_scorer
-from drivefuture_jax.metrics.pdm.toy_scene import constant_velocity_poses
-
-
-@pytest.fixture(scope="module")
-def world(tmp_path_factory):
-  root = tmp_path_factory.mktemp("world")
-  generate(
-    root,
-    num_logs=2,
-    seed=3,
-    image_size=(64, 36),
-    frames_per_log=24,
-    num_hard_logs=1,
-    groups_per_log=2,
-    pairs_per_group=2,
-  )
-  paths = NavsimPaths(
-    openscene_data_root=root / "openscene",
-    nuplan_maps_root=root / "maps",
-    navsim_exp_root=root / "exp",
-  )
-  return root, paths
+from drivefuture_jax.metrics.pdm import split_caches, split_scoring
+from tests.metrics.pdm.synthetic_world import scene_predictions
 
 
 def _env(monkeypatch, paths):
   monkeypatch.setenv("OPENSCENE_DATA_ROOT", str(paths.openscene_data_root))
   monkeypatch.setenv("NUPLAN_MAPS_ROOT", str(paths.nuplan_maps_root))
   monkeypatch.setenv("NAVSIM_EXP_ROOT", str(paths.navsim_exp_root))
-
-
-def _predictions(loader, kind="human"):
-  """Human future where the scene has 8 future frames, else (and for "cv") constant velocity."""
-  out = {}
-  for t in loader.tokens:
-    scene = loader.get_scene(t)
-    speed = float(np.hypot(*scene.current_frame.ego_velocity))
-    future = len(scene.frames) - scene.metadata.num_history_frames
-    if kind == "human" and future >= 8:
-      out[t] = scene.future_trajectory(8)
-    else:
-      out[t] = constant_velocity_poses(speed)
-  return out
-
-
-@pytest.fixture(scope="module")
-def test_split(world):
-  _, paths = world
-  split = resolve_split("synthetic_test", paths)
-  return split, split.scene_loader(paths, sensors=False)
-
-
-@pytest.fixture(scope="module")
-def human_scores(world, test_split, tmp_path_factory):
-  _, paths = world
-  split, loader = test_split
-  out = tmp_path_factory.mktemp("human")
-  return split_scoring.score_predictions(
-    split, _predictions(loader), metric="epdms", output_dir=out, paths=paths, progress=False
-  ), out
 
 
 def _read_csv(path):
@@ -110,7 +45,7 @@ def test_constant_velocity_scores_lower(world, test_split, human_scores, tmp_pat
   split, loader = test_split
   cv = split_scoring.score_predictions(
     split,
-    _predictions(loader, "cv"),
+    scene_predictions(loader, "cv"),
     metric="epdms",
     output_dir=tmp_path,
     paths=paths,
@@ -119,82 +54,12 @@ def test_constant_velocity_scores_lower(world, test_split, human_scores, tmp_pat
   assert cv["score"] < human_scores[0]["score"] - 0.1, (cv["score"], human_scores[0]["score"])
 
 
-def test_metric_cache_reused_and_route_centerline(world, test_split):
-  _, paths = world
-  _, loader = test_split
-  report = split_caches.build_metric_caches(loader, version="v2", paths=paths, progress=False)
-  assert report.built == 0 and report.reused == len(loader.tokens) and not report.failed
-  token = loader.tokens[0]
-  cache = report.load(token)
-  assert cache.version == "v2" and cache.num_steps == 41
-  assert report.files[token] == split_caches.cache_file(report.root, cache.log_name, token)
-  # The centerline passes under the ego and along the logged future.
-  from drivefuture_jax.geometry import local_to_global
-  from drivefuture_jax.metrics.pdm import geometry
-
-  fut = local_to_global(cache.human_future, cache.ego_state[:3])
-  _, dist = geometry.polyline_project(
-    cache.centerline, np.vstack([cache.ego_state[None, :2], fut[:, :2]])
-  )
-  assert dist.max() < 1.0, dist
-
-
-def test_metric_cache_of_an_older_format_is_refused_and_rebuilt(world, test_split):
-  from drivefuture_jax.metrics.pdm import metric_cache
-
-  _, paths = world
-  _, loader = test_split
-  token = loader.tokens[0]
-  report = split_caches.build_metric_caches(loader, version="v2", paths=paths, progress=False)
-  path = report.files[token]
-  # The same cache without its format stamp, as caches of format 1 were written.
-  with np.load(path) as data:
-    arrays = {k: data[k] for k in data.files if k != "format"}
-  np.savez_compressed(path, **arrays)
-  assert metric_cache.cache_format(path) == 1
-  with pytest.raises(ValueError, match=f"{token}.npz: metric cache of format 1.*rebuild"):
-    metric_cache.load_metric_cache(path)
-  again = split_caches.build_metric_caches(loader, version="v2", paths=paths, progress=False)
-  assert (again.stale, again.built, again.reused) == (1, 1, len(loader.tokens) - 1)
-  assert metric_cache.cache_format(path) == metric_cache.CACHE_FORMAT
-  assert again.load(token).token == token
-
-
-def test_route_correction_prepends_missing_start(world, test_split):
-  _, paths = world
-  _, loader = test_split
-  scene = loader.get_scene(loader.tokens[0])
-  graph = route.road_graph(get_map(scene.metadata.map_name, paths.nuplan_maps_root))
-  full = list(scene.current_frame.roadblock_ids)
-  pose = scene.current_frame.ego_pose
-  start, _ = route.current_roadblock_candidates(graph, pose, full)
-  assert start == full[0]
-  assert route.correct_route(graph, pose, full) == full
-  # Dropping the ego's roadblock: the backward search puts it back in front.
-  assert route.correct_route(graph, pose, full[1:]) == full
-
-
-def test_scene_inputs_feed_the_builder(world, test_split):
-  _, paths = world
-  _, loader = test_split
-  scene = loader.get_scene(loader.tokens[1])
-  inputs = scene_inputs.scene_inputs(
-    scene, get_map(scene.metadata.map_name, paths.nuplan_maps_root)
-  )
-  kinds = {p.kind for p in inputs.map_polygons}
-  assert {"roadblock", "lane", "lane_connector"} <= kinds
-  assert "roadblock_connector" not in kinds  # not part of NAVSIM's PDM drivable map
-  cache = cache_builder.build_metric_cache(inputs, version="v1")
-  assert cache.num_steps == 51 and cache.lane_on_route.any()
-  np.testing.assert_allclose(cache.human_future, scene.future_trajectory(8), atol=1e-9)
-
-
 def test_cli_end_to_end_and_resume(world, test_split, tmp_path, monkeypatch):
   _, paths = world
   _, loader = test_split
   _env(monkeypatch, paths)
   pred_file = tmp_path / "preds.json"
-  pred_file.write_text(json.dumps({t: p.tolist() for t, p in _predictions(loader).items()}))
+  pred_file.write_text(json.dumps({t: p.tolist() for t, p in scene_predictions(loader).items()}))
   out = tmp_path / "out"
   argv = ["--split", "synthetic_test", "--predictions", str(pred_file), "--metric", "epdms"]
   argv += ["--output", str(out), "--workers", "2", "--no-progress"]
@@ -294,7 +159,7 @@ def test_cli_reports_missing_and_unused_predictions(
     "data_split: synthetic_test\nnum_history_frames: 4\nnum_future_frames: 10\n"
     f"frame_interval: 1\nhas_route: true\ntokens: {json.dumps(chosen)}\n"
   )
-  human = _predictions(loader)
+  human = scene_predictions(loader)
   given = {t: human[t].tolist() for t in [*chosen[:4], *others]}
   pred_file = tmp_path / "preds.json"
   pred_file.write_text(json.dumps(given))
@@ -353,7 +218,7 @@ def test_coverage_warnings_silent_when_predictions_match():
 
 def test_submission_pickle_predictions(tmp_path, test_split):
   _, loader = test_split
-  preds = _predictions(loader)
+  preds = scene_predictions(loader)
   team = {k: "x" for k in submission.TEAM_FIELDS}
   path = tmp_path / "submission.pkl"
   submission.write_submission(path, team=team, predictions=preds)
@@ -366,7 +231,7 @@ def test_submission_pickle_predictions(tmp_path, test_split):
 def test_v1_and_v2_columns(world, test_split, tmp_path):
   _, paths = world
   split, loader = test_split
-  preds = _predictions(loader)
+  preds = scene_predictions(loader)
   s1 = split_scoring.score_predictions(
     split, preds, metric="pdms", output_dir=tmp_path / "v1", paths=paths, progress=False
   )
@@ -396,47 +261,11 @@ def test_v1_and_v2_columns(world, test_split, tmp_path):
     assert f["score"] == pytest.approx(expect, abs=1e-12)
 
 
-def test_gaussian_weights_by_hand():
-  w = aggregate.gaussian_weights(
-    np.array([0.0, 0.0]), np.array([[0.0, 0.0], [0.3, 0.4], [1.0, 0.0]])
-  )
-  raw = np.exp(-np.array([0.0, 0.25, 1.0]) / 0.2)
-  np.testing.assert_allclose(w, raw / raw.sum(), rtol=1e-12)
-  # Far from every start: the kernel underflows and the weights become uniform.
-  far = aggregate.gaussian_weights(np.array([1e3, 0.0]), np.zeros((4, 2)))
-  np.testing.assert_allclose(far, 0.25)
-
-
-def test_two_stage_aggregation_by_hand():
-  mapping = TwoStageMapping((TwoStageGroup("o", "p", (("n1", "q1"), ("n2", "q2"))),))
-  rows = {
-    "o": {"score": 0.8, "endpoint_x": 0.0, "endpoint_y": 0.0},
-    "p": {"score": 0.6, "endpoint_x": 10.0, "endpoint_y": 0.0},
-    "n1": {"score": 1.0, "start_point_x": 0.0, "start_point_y": 0.0},
-    "n2": {"score": 0.0, "start_point_x": 0.3, "start_point_y": 0.0},
-    "q1": {"score": 0.5, "start_point_x": 10.0, "start_point_y": 0.4},
-    "q2": {"score": 1.0, "start_point_x": 10.0, "start_point_y": 0.0},
-  }
-  agg = aggregate.two_stage_scores(rows, mapping, ["score"])
-  w_now = np.array([1.0, np.exp(-0.09 / 0.2)])
-  w_now /= w_now.sum()
-  w_prev = np.array([np.exp(-0.16 / 0.2), 1.0])
-  w_prev /= w_prev.sum()
-  g_now = 0.8 * (w_now @ [1.0, 0.0])
-  g_prev = 0.6 * (w_prev @ [0.5, 1.0])
-  assert agg["combined"]["score"] == pytest.approx((g_now + g_prev) / 2, rel=1e-12)
-  assert agg["stage_one"]["score"] == pytest.approx(0.7)
-  assert agg["groups"] == 1 and not agg["skipped_groups"]
-  assert agg["group_values"] == {"o": agg["combined"]}
-  del rows["q2"]
-  assert aggregate.two_stage_scores(rows, mapping, ["score"])["groups"] == 0
-
-
 def test_two_stage_split_end_to_end(world, tmp_path):
   _, paths = world
   split = resolve_split("synthetic_hard_two_stage", paths)
   loader = split.scene_loader(paths, sensors=False)
-  preds = _predictions(loader)
+  preds = scene_predictions(loader)
   summary = split_scoring.score_predictions(
     split, preds, metric="epdms", output_dir=tmp_path, paths=paths, progress=False
   )
@@ -481,7 +310,7 @@ def test_pre_fix_filter_and_given_ec_change_only_what_they_should(world, test_sp
   _, loader = test_split
   report = split_caches.build_metric_caches(loader, version="v2", paths=paths, progress=False)
   cache = report.load(loader.tokens[2])
-  poses = _predictions(loader)[loader.tokens[2]]
+  poses = scene_predictions(loader)[loader.tokens[2]]
   base = pdm_scorer.score(cache, poses)
   with_ec = pdm_scorer.score(cache, poses, two_frame_extended_comfort=np.array([0.0]))
   assert np.isnan(base["two_frame_extended_comfort"][0])

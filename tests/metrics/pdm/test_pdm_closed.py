@@ -152,7 +152,7 @@ def test_metric_cache_holds_the_extended_trajectory(version):
 
 
 # ---------------------------------------------------------------------------------------------
-# Against the independent per-proposal reference (tests/metrics/navsim_reference.py)
+# Against the independent per-proposal reference (tests/metrics/pdm/navsim_reference.py)
 
 
 def _toy_scenes():
