@@ -12,6 +12,8 @@ The map (`write_tiny_map`) is a straight road along +x:
 
 The log (`make_log_frames`) drives the ego along a curve, one frame every 0.5 s, with tokens
 `f"{log_index:02x}{i:014x}"` and route ["10", "30", "20"] except at the frames in `no_route`.
+Stage-two scenes on log_a (`synthetic_scene_dict`, `two_stage_root`) and the odd values fuzzed
+frames and scenes are made of (`odd_values`) are shared by the log, scene and split tests.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ import json
 import pickle
 from pathlib import Path
 
+import hypothesis.strategies as st
 import numpy as np
 import pytest
 import shapely
@@ -258,3 +261,84 @@ def paths(openscene_root, maps_root, tmp_path) -> NavsimPaths:
     nuplan_maps_root=maps_root,
     navsim_exp_root=tmp_path / "exp",
   )
+
+
+def synthetic_scene_dict(token, original_final_token, log_name="log_a", n=5):
+  """A stage-two scene pickle's dict (NAVSIM's SyntheticSceneMetadata layout) on log_a."""
+  frames = []
+  for i in range(n):
+    pose = ego_pose_at(10 + i)
+    frames.append(
+      {
+        "token": token if i == 3 else f"{token[:-1]}{i}",
+        "timestamp": 1_600_000_005_000_000 + 500_000 * i,
+        "roadblock_ids": ["10", "30"],
+        "traffic_lights": [(31, True)],
+        "annotations": {
+          "boxes": np.zeros((1, 7)),
+          "names": ["vehicle"],
+          "velocity_3d": np.zeros((1, 3)),
+          "instance_tokens": ["i0"],
+          "track_tokens": ["t0"],
+        },
+        "ego_status": {
+          "ego_pose": pose,
+          "ego_velocity": np.array([3.0, 0.0], dtype=np.float32),
+          "ego_acceleration": np.zeros(2, dtype=np.float32),
+          "driving_command": np.array([0, 1, 0, 0]),
+          "in_global_frame": True,
+        },
+        "lidar_path": None,
+        "camera_dict": {
+          "cam_f0": {
+            "data_path": Path(f"{log_name}/CAM_F0/{token}.jpg"),
+            "sensor2lidar_rotation": np.eye(3),
+            "sensor2lidar_translation": np.zeros(3),
+            "cam_intrinsic": np.eye(3),
+            "distortion": np.zeros(5),
+          },
+          **{name.lower(): {} for name in CAMERA_NAMES[1:]},
+        },
+      }
+    )
+  return {
+    "scene_metadata": {
+      "log_name": log_name,
+      "scene_token": token,
+      "map_name": "us-ma-boston",
+      "initial_token": token,
+      "num_history_frames": 4,
+      "num_future_frames": 1,
+      "corresponding_original_scene": original_final_token,
+      "corresponding_original_initial_token": token_of(1, 3),
+    },
+    "frames": frames,
+    "extended_traffic_light_data": [[(31, True)], [(31, False)]],
+    "extended_detections_tracks": None,
+  }
+
+
+@pytest.fixture
+def two_stage_root(openscene_root):
+  """Three synthetic scenes: two ending on log_a's frames 11 and 12, one on no frame."""
+  folder = openscene_root / "hard_two_stage" / "synthetic_scene_pickles"
+  folder.mkdir(parents=True)
+  # Stage 1 with 4 + 8 frames, interval 1: scene at frame 3 ends at frame 11.
+  for token, final in (("a" * 17, token_of(1, 11)), ("b" * 17, token_of(1, 12)), ("c" * 17, "x")):
+    (folder / f"{token}.pkl").write_bytes(pickle.dumps(synthetic_scene_dict(token, final)))
+  return folder
+
+
+# Values of every kind a fuzzed frame or scene field may take.
+odd_values = st.one_of(
+  st.none(),
+  st.booleans(),
+  st.integers(-5, 5),
+  st.floats(allow_nan=True),
+  st.text(max_size=5),
+  st.lists(st.integers(0, 3), max_size=5),
+  st.lists(st.floats(), max_size=8),
+  st.dictionaries(st.text(max_size=3), st.integers(), max_size=2),
+  st.just(np.zeros((2, 7))),
+  st.just([(1, "red")]),
+)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import pickle
+
 import numpy as np
 import pytest
 
@@ -146,3 +148,18 @@ def test_curb_returns_follow_the_road_edges(scanner_and_ego):
   assert curb.shape[1] > 10
   assert np.all(np.hypot(curb[0], curb[1]) < lidar.CURB_RANGE_M + 0.5)
   assert np.all((curb[2] > 0.0) & (curb[2] < lidar.CURB_HEIGHT_M))
+
+
+def test_every_log_frame_has_its_point_cloud(world_root):
+  osr = world_root / "openscene"
+  for split in ("synthetic_train", "synthetic_test", "synthetic_hard"):
+    for log in (osr / "navsim_logs" / split).glob("*.pkl"):
+      frames = pickle.loads(log.read_bytes())
+      for k, f in enumerate(frames):
+        assert f["lidar_path"] == f"{f['log_name']}/MergedPointCloud/{f['token']}.pcd"
+        np.testing.assert_array_equal(f["lidar2ego"], np.eye(4))
+        if k % 7:
+          continue
+        points = sensors.load_lidar_pcd(osr / "sensor_blobs" / split / f["lidar_path"])
+        assert points.shape[0] == 6 and 1000 < points.shape[1] < 5000, points.shape
+        assert np.all(np.hypot(points[0], points[1]) < 85.0)
