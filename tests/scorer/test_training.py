@@ -12,7 +12,7 @@ from drivefuture_jax.data.paths import NavsimPaths
 from drivefuture_jax.scorer import model, targets, training
 from drivefuture_jax.training.state import TrainState
 
-from .test_model_loss import TINY
+from .test_model import TINY
 from .test_targets import small_vocabulary
 
 SETTINGS = FeatureSettings(
