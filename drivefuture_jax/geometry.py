@@ -9,7 +9,7 @@ The PDM scorer reproduces NAVSIM's scores bit for bit, and they sit on floating-
 (strict thresholds, an unclipped arccos for an agent straight ahead). Every formula here
 therefore keeps the order of floating-point operations the scorer was matched to NAVSIM with; do
 not "simplify" one (factor the rotation out of the translation, reorder a sum, ...) without
-running the NAVSIM fixture tests (tests/metrics/test_navsim_fixtures.py).
+running the NAVSIM fixture tests (tests/metrics/pdm/test_navsim_fixtures.py).
 
 Two angle ranges exist because nuPlan uses both, in different places of the same pipeline:
 `principal_value` ([-pi, pi), a modulo) and `normalize_angle` ([-pi, pi], arctan2 of sin and cos).
