@@ -1,0 +1,167 @@
+"""The mechanism diagnostics of `drivefuture_jax.runs.diagnose` on the tiny config: latent
+similarities, branch differences over the steps, LatentAlign's alpha, and the CLI's files."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+
+from drivefuture_jax.diffusion.guidance import PFGSchedule, step_weights
+from drivefuture_jax.runs import build, diagnose
+from drivefuture_jax.training.checkpointing import Checkpointer, save_config_json
+from drivefuture_jax.training.state import TrainState
+from drivefuture_jax.training.steps import StepConfig
+from tests.conftest import random_batch, tiny_config
+
+
+@pytest.fixture(scope="module")
+def config():
+  return tiny_config()
+
+
+@pytest.fixture(scope="module")
+def fresh(config):
+  return build.build_model(config, seed=0)
+
+
+def _batch(config, n=3):
+  b = random_batch(config, n, seed=2)
+  return {
+    "images": b.images,
+    "status": b.status,
+    "ego_motion": b.ego_motion,
+    "trajectory": b.trajectory,
+    "future_images": b.future_images,
+  }
+
+
+def test_latent_comparison_is_finite_and_in_range(config, fresh):
+  out = nnx.jit(diagnose.latent_comparison)(fresh, _batch(config))
+  for latent in diagnose.LATENTS:
+    for target in ("teacher", "pooled"):
+      assert f"{latent}_vs_{target}/cosine" in out
+  assert "gt_vs_kin/cosine" in out and "gt_vs_null/rel_mse" in out
+  for name, v in out.items():
+    v = np.asarray(v)
+    assert v.shape == (3,) and np.all(np.isfinite(v)), name
+    if name.endswith("/cosine"):
+      assert np.all(np.abs(v) <= 1 + 1e-5), name
+    else:
+      assert np.all(v >= 0), name
+
+
+def test_a_latent_compared_with_itself_has_cosine_one(config, fresh, monkeypatch):
+  """Through latent_comparison's own path: the target replaced by the compared latent."""
+  monkeypatch.setattr(diagnose, "future_targets", lambda model, z_gt, fut: {"teacher": z_gt})
+  out = nnx.jit(diagnose.latent_comparison)(fresh, _batch(config))
+  np.testing.assert_allclose(np.asarray(out["gt_vs_teacher/cosine"]), 1.0, atol=1e-5)
+  np.testing.assert_allclose(np.asarray(out["gt_vs_teacher/mse"]), 0.0, atol=1e-10)
+  assert np.all(np.asarray(out["null_vs_teacher/cosine"]) < 0.999)  # others are not equal
+
+
+@pytest.fixture(scope="module")
+def branch_ratios(config, fresh):
+  """params -> eps_branch_trace of a two-scene batch, compiled once for every parameter set."""
+  b = _batch(config, 2)
+  sampler_cfg = build.sampler_config(config)
+  weights = step_weights(PFGSchedule(), sampler_cfg.num_steps)
+  keys = jax.random.split(jax.random.key(0), 2)
+  graphdef = nnx.graphdef(fresh)
+
+  @jax.jit
+  def run(params):
+    m = nnx.merge(graphdef, params)
+    z_t, _ = m.encode(b["images"], b["status"])
+    return diagnose.eps_branch_trace(
+      m,
+      z_t,
+      b["ego_motion"],
+      keys,
+      weights,
+      schedule=build.diffusion_schedule(config),
+      config=sampler_cfg,
+    )
+
+  return run, sampler_cfg
+
+
+def test_zero_initialised_future_attention_makes_the_branches_equal(fresh, branch_ratios):
+  run, cfg = branch_ratios
+  out = run(nnx.state(fresh))
+  s, p = cfg.num_steps, cfg.num_proposals
+  for k in ("kin", "tw", "guided"):
+    assert out[k].shape == (s, 2, p)
+    np.testing.assert_allclose(np.asarray(out[k]), 0.0, atol=1e-6)
+  assert all(r["future_out_norm"] == 0.0 for r in diagnose.future_attention_norms(fresh))
+  # the check can fail: a future cross-attention that has grown separates the branches
+  graphdef, params = nnx.split(fresh)
+  grown = nnx.merge(graphdef, jax.tree.map(lambda x: x, params))
+  rng = np.random.default_rng(0)
+  for blk in grown.planner.blocks:
+    kernel = blk.future_attn.out.kernel
+    kernel[...] = jnp.asarray(0.3 * rng.normal(size=kernel.shape), kernel.dtype)
+  out = run(nnx.state(grown))
+  assert float(np.mean(out["kin"])) > 1e-3 and float(np.mean(out["tw"])) > 1e-3
+  assert np.all(np.isfinite(np.asarray(out["guided"])))
+  assert all(r["future_out_norm"] > 0 for r in diagnose.future_attention_norms(grown))
+
+
+def test_alpha_curve_falls_from_one_to_zero():
+  cfg = StepConfig(steps_per_epoch=10, total_epochs=100)
+  curve = diagnose.alpha_curve(cfg, 1000, num_points=50)
+  alpha = np.asarray(curve["alpha"])
+  assert alpha[0] > 0.99 and alpha[-1] < 0.05 and np.all(np.diff(alpha) <= 1e-7)
+  assert 0 < curve["step_alpha_below_0.5"] < curve["step_alpha_below_0.05"] <= 1000
+  forced = diagnose.alpha_curve(
+    StepConfig(steps_per_epoch=10, total_epochs=20, force_alpha_one=True), 200
+  )
+  assert set(forced["alpha"]) == {1.0} and forced["step_alpha_below_0.5"] is None
+
+
+def test_summaries():
+  s = diagnose.summarize(np.array([1.0, 2.0, 3.0, np.nan]))
+  assert (s["mean"], s["median"], s["n"]) == (2.0, 2.0, 3)
+  fams = diagnose.by_family(["a", "b", "c"], np.array([1.0, 3.0, 5.0]), {"a": "x", "b": "x"})
+  assert fams == {"unlabelled": 5.0, "x": 2.0}
+  assert diagnose.pick_tokens(list("abcdef"), 3) == ["a", "c", "f"]
+  names = diagnose.scaled_schedules(PFGSchedule(), (0, 2))
+  assert names["x0"].w_kin_max == 0 and names["x2"].w_tw_max == 2 * PFGSchedule().w_tw_max
+
+
+def _saved_run(workdir, config, model, step):
+  """A training run's folder (checkpoint, config.json, batch.json) holding `model` at `step`."""
+  settings = build.train_settings(config)
+  optimizer, _ = settings.make_optimizer()
+  state = TrainState.create(nnx.state(model), optimizer, seed=0, ema=settings.ema_decay > 0)
+  checkpointer = Checkpointer(workdir)
+  checkpointer.save(step, state)
+  checkpointer.close()
+  save_config_json(workdir, build.record(config))
+  (workdir / "batch.json").write_text(json.dumps({"steps_per_epoch": 4}))
+
+
+def test_cli_writes_its_files(tiny_world, tmp_path, monkeypatch, config, fresh):
+  for k, v in tiny_world.items():
+    monkeypatch.setenv(k, v)
+  run = tmp_path / "run"
+  _saved_run(run, config, fresh, step=1)
+  out = tmp_path / "diag"
+  args = ["--workdir", str(run), "--split", "synthetic_test", "--out", str(out)]
+  assert diagnose.main([*args, "--max-tokens", "3", "--batch-size", "2", "--scales", "0,1"]) == 0
+  result = json.loads((out / "diagnostics.json").read_text())
+  assert result["tokens"] == 3 and result["step"] == 1
+  assert -1 <= result["latents"]["gt_vs_teacher/cosine"]["mean"] <= 1
+  assert len(result["eps"]["kin"]["per_step"]) == config.sampler.num_steps
+  assert result["alpha"]["alpha_at_checkpoint"] > 0.99
+  assert set(result["guidance_scales"]) == {"x0", "x1"}
+  for row in result["guidance_scales"].values():
+    assert 0 <= row["selected"] <= 1 and row["best"] >= row["selected"] - 1e-9
+  text = (out / "diagnostics.md").read_text()
+  assert "## (a)" in text and "## (d)" in text
+  for name in ("latent_similarity", "eps_branches", "alpha", "guidance_scales"):
+    assert (out / f"{name}.png").stat().st_size > 0
+  # a folder that is no run: a clear error naming it
+  assert diagnose.main(["--workdir", str(tmp_path / "none"), *args[2:]]) == 2
