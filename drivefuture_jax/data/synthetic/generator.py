@@ -48,6 +48,7 @@ from drivefuture_jax.data.synthetic import traffic, writers
 from drivefuture_jax.data.synthetic.lidar import LidarScanner, encode_pcd
 from drivefuture_jax.data.synthetic.render import Renderer, encode_jpeg
 from drivefuture_jax.data.synthetic.world import LOCATIONS, World, build_world
+from drivefuture_jax.geometry import principal_value
 
 TRAIN, TEST, HARD = "synthetic_train", "synthetic_test", "synthetic_hard"
 TWO_STAGE = "synthetic_hard_two_stage"
@@ -238,7 +239,7 @@ class _LogPath:
   def pose(self, s: float, dlat: float, dyaw: float) -> tuple:
     """Pose at arc length `s` on the path, shifted `dlat` to the left and turned by `dyaw`."""
     x, y, yaw = (float(np.interp(s, self.knots, self.xyyaw[:, k])) for k in range(3))
-    return (x - np.sin(yaw) * dlat, y + np.cos(yaw) * dlat, float(geo.wrap_angle(yaw + dyaw)))
+    return (x - np.sin(yaw) * dlat, y + np.cos(yaw) * dlat, float(principal_value(yaw + dyaw)))
 
 
 def _pair_trajectory(frames: list, path: _LogPath, i: int, offset) -> dict:

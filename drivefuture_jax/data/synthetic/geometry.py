@@ -12,10 +12,6 @@ import numpy as np
 
 from drivefuture_jax.geometry import principal_value
 
-# The synthetic world's modules call nuPlan's [-pi, pi) wrap by this name; it is
-# `drivefuture_jax.geometry.principal_value` (not `normalize_angle`, whose range is [-pi, pi]).
-wrap_angle = principal_value
-
 
 def arc_length(points: np.ndarray) -> np.ndarray:
   """Cumulative arc length of a polyline.

@@ -24,6 +24,7 @@ from drivefuture_jax.data.synthetic import geometry as geo
 from drivefuture_jax.data.synthetic.render import GRASS, WALKWAY
 from drivefuture_jax.data.synthetic.traffic import EGO_LENGTH, EGO_REAR_AXLE_TO_CENTER, EGO_WIDTH
 from drivefuture_jax.data.synthetic.world import World
+from drivefuture_jax.geometry import principal_value
 
 SENSOR_XYZ = (1.2, 0.0, 1.9)  # roof LiDAR in the ego frame
 NUM_RINGS = 20
@@ -185,7 +186,7 @@ class LidarScanner:
     half_angle = np.where(dist > radius, np.arcsin(np.minimum(1.0, radius / dist)), np.pi)
     box_az = np.arctan2(dxy[:, 1], dxy[:, 0])
     ray_az = np.arctan2(dirs[:NUM_AZIMUTHS, 1], dirs[:NUM_AZIMUTHS, 0])  # ring 0's columns
-    seen = np.abs(geo.wrap_angle(ray_az[None, :] - box_az[:, None])) <= half_angle[:, None]
+    seen = np.abs(principal_value(ray_az[None, :] - box_az[:, None])) <= half_angle[:, None]
     b, a = np.nonzero(seen)
     if not len(b):
       return t_obj, k_obj, kinds

@@ -26,6 +26,7 @@ import numpy as np
 
 from drivefuture_jax.data.synthetic import geometry as geo
 from drivefuture_jax.data.synthetic.world import GREEN, RED, YELLOW, World
+from drivefuture_jax.geometry import principal_value
 
 DT = 0.1
 STEPS_PER_FRAME = 5  # 10 Hz simulation, 2 Hz frames
@@ -141,7 +142,7 @@ class EgoWobble:
     moved = (
       float(x - np.sin(yaw) * d),
       float(y + np.cos(yaw) * d),
-      float(geo.wrap_angle(yaw + np.arctan2(d1, along))),
+      float(principal_value(yaw + np.arctan2(d1, along))),
     )
     return moved, float(np.hypot(along, d1)), kappa + d2
 
@@ -781,7 +782,7 @@ class Simulation:
     x, y, yaw = geo.pose_at(e.centerline, e.cum, v.s)
     if v.lateral:
       x, y = x - np.sin(yaw) * v.lateral, y + np.cos(yaw) * v.lateral
-      yaw = float(geo.wrap_angle(yaw + np.arctan2(v.lateral_rate, max(v.v, 1.0))))
+      yaw = float(principal_value(yaw + np.arctan2(v.lateral_rate, max(v.v, 1.0))))
     return x, y, yaw
 
   def _ego_command(self) -> np.ndarray:
@@ -827,7 +828,7 @@ class Simulation:
         x, y = float(pos[0]), float(pos[1])
         yaw = float(np.arctan2(cw.axis[1], cw.axis[0]) + (0.0 if p.direction > 0 else np.pi))
         speed = p.speed if p.crossing else 0.0
-      boxes.append((x, y, p.height / 2.0, 0.6, 0.6, p.height, float(geo.wrap_angle(yaw))))
+      boxes.append((x, y, p.height / 2.0, 0.6, 0.6, p.height, float(principal_value(yaw))))
       vels.append((speed * np.cos(yaw), speed * np.sin(yaw)))
       names.append("pedestrian")
       tracks.append(p.track)

@@ -24,6 +24,7 @@ import shapely
 from shapely.geometry import LineString, Polygon
 
 from drivefuture_jax.data.synthetic import geometry as geo
+from drivefuture_jax.geometry import principal_value
 
 
 @dataclasses.dataclass(frozen=True)
@@ -387,7 +388,7 @@ def build_world(location: LocationSpec, seed: int) -> World:
           continue
         lanes_out = group_lanes[g_out]
         h_out = geo.headings(elements[lanes_out[0]].centerline)[0]
-        dh = float(geo.wrap_angle(h_out - h_in))
+        dh = float(principal_value(h_out - h_in))
         if abs(dh) > np.deg2rad(150):
           continue
         if not signalised or abs(dh) < np.deg2rad(35):

@@ -21,6 +21,7 @@ from drivefuture_jax.data.pickles import numpy1_pickle
 from drivefuture_jax.data.synthetic import geometry as geo
 from drivefuture_jax.data.synthetic.render import CAMERA_NAMES, Camera
 from drivefuture_jax.data.synthetic.world import RED, World
+from drivefuture_jax.geometry import principal_value
 
 MAP_VERSION = "nuplan-maps-v1.0"
 LIDAR_FOLDER = "MergedPointCloud"
@@ -150,12 +151,12 @@ def annotations_in_ego_frame(state, ego_pose, rng: np.random.Generator) -> dict:
   rot = geo.rotz(-yaw)[:2, :2]
   local = boxes[keep].copy()
   local[:, :2] = d[keep] @ rot.T
-  local[:, 6] = geo.wrap_angle(local[:, 6] - yaw)
+  local[:, 6] = principal_value(local[:, 6] - yaw)
   # Detection noise, as a perception stack's boxes jitter: without it every agent sits exactly
   # on a lane centre, collinear with the ego to the last bit, a case real logs never show.
   jitter = rng.normal(size=(len(keep), 3)) * DETECTION_NOISE
   local[:, :2] += jitter[:, :2]
-  local[:, 6] = geo.wrap_angle(local[:, 6] + jitter[:, 2])
+  local[:, 6] = principal_value(local[:, 6] + jitter[:, 2])
   vel = np.zeros((len(keep), 3))
   vel[:, :2] = state.velocities[keep] @ rot.T
   return {
