@@ -274,29 +274,6 @@ def _pair_trajectory(frames: list, path: _LogPath, i: int, offset) -> dict:
   return out
 
 
-def _ego_footprint(pose) -> shapely.Polygon:
-  """The ego's box (NAVSIM's Pacifica dimensions) at a rear-axle pose."""
-  x, y, yaw = pose
-  c, s = np.cos(yaw), np.sin(yaw)
-  cx, cy = x + c * traffic.EGO_REAR_AXLE_TO_CENTER, y + s * traffic.EGO_REAR_AXLE_TO_CENTER
-  half = np.array([traffic.EGO_LENGTH, traffic.EGO_WIDTH]) / 2.0
-  corners = np.array([(1, 1), (-1, 1), (-1, -1), (1, -1)]) * half
-  return shapely.Polygon(
-    np.stack(
-      [cx + c * corners[:, 0] - s * corners[:, 1], cy + s * corners[:, 0] + c * corners[:, 1]], 1
-    )
-  )
-
-
-def _object_polygons(boxes: np.ndarray) -> np.ndarray:
-  """Shapely footprints of (N, 7) object boxes."""
-  x, y, _, length, width, _, yaw = (boxes[:, k : k + 1] for k in range(7))
-  dx = np.array([1, -1, -1, 1]) * length / 2.0
-  dy = np.array([1, 1, -1, -1]) * width / 2.0
-  c, s = np.cos(yaw), np.sin(yaw)
-  return shapely.polygons(np.stack([x + c * dx - s * dy, y + s * dx + c * dy], -1))
-
-
 def _plausible_pair(frames: list, states: list, path: _LogPath, i: int, drivable, rng) -> tuple:
   """A perturbation of one stage-2 pair whose every frame is a state a planner could reach.
 
@@ -311,11 +288,14 @@ def _plausible_pair(frames: list, states: list, path: _LogPath, i: int, drivable
 
   def plausible(trajectory: dict) -> bool:
     for j, (pose, _, _) in trajectory.items():
-      footprint = _ego_footprint(pose)
+      footprint = traffic.ego_polygon(pose)
       if not drivable.contains(footprint):
         return False
       boxes = np.asarray(states[j].boxes).reshape(-1, 7)
-      if len(boxes) and shapely.intersects(footprint, _object_polygons(boxes)).any():
+      if (
+        len(boxes)
+        and shapely.intersects(footprint, geo.box_polygons(*boxes[:, [0, 1, 6, 3, 4]].T)).any()
+      ):
         return False
     return True
 

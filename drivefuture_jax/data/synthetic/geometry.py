@@ -9,8 +9,9 @@ cumulative segment length from the first point.
 from __future__ import annotations
 
 import numpy as np
+import shapely
 
-from drivefuture_jax.geometry import principal_value
+from drivefuture_jax.geometry import box_corners, principal_value
 
 
 def arc_length(points: np.ndarray) -> np.ndarray:
@@ -170,3 +171,11 @@ def rotz(yaw: float) -> np.ndarray:
   """
   c, s = np.cos(yaw), np.sin(yaw)
   return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def box_polygons(x, y, yaw, length, width) -> np.ndarray:
+  """Shapely footprints of boxes centred at (x, y): (...) arrays -> (...) polygons.
+
+  Corners by `drivefuture_jax.geometry.box_corners` (front left first).
+  """
+  return shapely.polygons(box_corners(x, y, yaw, length, width))

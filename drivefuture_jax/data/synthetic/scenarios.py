@@ -460,21 +460,6 @@ def stage(family: str, world: World, rng: np.random.Generator, num_frames: int) 
 # Checking a simulated trace
 
 
-def _footprint(x, y, yaw, length, width) -> shapely.Polygon:
-  c, s = np.cos(yaw), np.sin(yaw)
-  dx = np.array([1, -1, -1, 1]) * length / 2.0
-  dy = np.array([1, 1, -1, -1]) * width / 2.0
-  return shapely.Polygon(np.stack([x + c * dx - s * dy, y + s * dx + c * dy], -1))
-
-
-def _ego_footprint(frame: traffic.FrameState) -> shapely.Polygon:
-  x, y, yaw = frame.ego
-  d = traffic.EGO_REAR_AXLE_TO_CENTER
-  return _footprint(
-    x + d * np.cos(yaw), y + d * np.sin(yaw), yaw, traffic.EGO_LENGTH, traffic.EGO_WIDTH
-  )
-
-
 def in_ego_frame(frame: traffic.FrameState, track: str) -> tuple | None:
   """(longitudinal, lateral, speed) of a track relative to the ego's rear axle, or None."""
   hits = np.flatnonzero(frame.tracks == track)
@@ -519,9 +504,11 @@ def check(event: StagedEvent, trace: traffic.Trace, world: World) -> str | None:
   frames, e = trace.frames, event.event_frame
   window = range(e, min(len(frames), e + FUTURE_FRAMES + 1))
   for k, f in enumerate(frames):
-    ego = _ego_footprint(f)
+    ego = traffic.ego_polygon(f.ego)
     for box, name in zip(f.boxes, f.names, strict=True):
-      if name in ("vehicle", "pedestrian") and ego.intersects(_footprint(*box[[0, 1, 6, 3, 4]])):
+      if name in ("vehicle", "pedestrian") and ego.intersects(
+        geo.box_polygons(*box[[0, 1, 6, 3, 4]])
+      ):
         return f"the ego touches a {name} at frame {k}"
   if max(ego_decelerations(frames)[list(window)]) < 0.8:
     return "the ego does not slow down for the event"

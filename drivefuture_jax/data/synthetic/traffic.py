@@ -933,3 +933,10 @@ __all__ = [
   "Trace",
   "simulate",
 ]
+
+
+def ego_polygon(pose):
+  """The ego's box (NAVSIM's Pacifica dimensions) at a rear-axle pose (x, y, yaw): a polygon."""
+  x, y, yaw = pose
+  d = EGO_REAR_AXLE_TO_CENTER
+  return geo.box_polygons(x + np.cos(yaw) * d, y + np.sin(yaw) * d, yaw, EGO_LENGTH, EGO_WIDTH)
