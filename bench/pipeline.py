@@ -120,9 +120,7 @@ def main() -> None:
       workers=args.cache_workers,
     )
     print(f"world: {summary['frames']} frames at {width}x{height} in {summary['seconds']} s")
-  paths = NavsimPaths(
-    openscene_data_root=world / "openscene", nuplan_maps_root=world / "maps", navsim_exp_root=tmp
-  )
+  paths = NavsimPaths.of_world(world, tmp)
   demo = load_config(ROOT / "configs" / "demo.py")
   navtrain_size = load_config(
     ROOT / "configs" / "demo.py",

@@ -389,11 +389,7 @@ def ours(world: Path, split: str, version: str, human_filter: str, traffic: str,
   from drivefuture_jax.metrics.pdm import split_caches
   from drivefuture_jax.metrics.pdm.split_scoring import load_predictions, score_predictions
 
-  paths = NavsimPaths(
-    openscene_data_root=world / "openscene",
-    nuplan_maps_root=world / "maps",
-    navsim_exp_root=out / "exp",
-  )
+  paths = NavsimPaths.of_world(world, out / "exp")
   resolved = resolve_split(world / "openscene" / "splits" / f"{split}.yaml", paths)
   results = {}
   t0 = time.perf_counter()

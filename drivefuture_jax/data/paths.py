@@ -54,6 +54,27 @@ class NavsimPaths:
       navsim_devkit_root=_env_path(env, ENV_NAVSIM_DEVKIT_ROOT),
     )
 
+  @classmethod
+  def of_world(cls, root: str | os.PathLike, exp: str | os.PathLike | None = None) -> NavsimPaths:
+    """The roots of a world laid out as the synthetic generator writes one: root/openscene,
+    root/maps and root/exp (or `exp`)."""
+    root = Path(root)
+    return cls(
+      openscene_data_root=root / "openscene",
+      nuplan_maps_root=root / "maps",
+      navsim_exp_root=Path(exp) if exp is not None else root / "exp",
+    )
+
+  def environment(self) -> dict[str, str]:
+    """The environment variables that `from_env` reads back as these roots (set ones only)."""
+    pairs = (
+      (ENV_OPENSCENE_DATA_ROOT, self.openscene_data_root),
+      (ENV_NUPLAN_MAPS_ROOT, self.nuplan_maps_root),
+      (ENV_NAVSIM_EXP_ROOT, self.navsim_exp_root),
+      (ENV_NAVSIM_DEVKIT_ROOT, self.navsim_devkit_root),
+    )
+    return {name: str(path) for name, path in pairs if path is not None}
+
   @staticmethod
   def _require(root: Path | None, variable: str, what: str) -> Path:
     if root is None:

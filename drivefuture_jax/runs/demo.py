@@ -30,6 +30,7 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from drivefuture_jax import viz
+from drivefuture_jax.data.paths import NavsimPaths
 from drivefuture_jax.data.synthetic import generate
 from drivefuture_jax.metrics.intervals import bootstrap_interval, paired_difference
 from drivefuture_jax.metrics.pdm.split_scoring import unit_scores
@@ -85,11 +86,7 @@ def run_demo(
   if not (world / "openscene" / "navsim_logs").is_dir():
     _log(f"1/4 generating the synthetic world ({logs} logs) in {world}")
     generate(world, num_logs=logs, seed=seed, workers=2)
-  os.environ.update(
-    OPENSCENE_DATA_ROOT=str(world / "openscene"),
-    NUPLAN_MAPS_ROOT=str(world / "maps"),
-    NAVSIM_EXP_ROOT=str(world / "exp"),
-  )
+  os.environ.update(NavsimPaths.of_world(world).environment())
   config = load_config("configs/demo.py", [f"train.epochs={epochs}", *overrides])
   workdir = out / "train"
   _log(f"2/4 training configs/demo.py for {epochs} epochs in {workdir}")

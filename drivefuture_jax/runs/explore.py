@@ -177,11 +177,7 @@ def prepare_world(settings: ExploreSettings, *, image_size: tuple[int, int] = (2
       pairs_per_group=1,
     )
     maps.clear_map_cache()
-  paths = NavsimPaths(
-    openscene_data_root=root / "openscene",
-    nuplan_maps_root=root / "maps",
-    navsim_exp_root=root / "exp",
-  )
+  paths = NavsimPaths.of_world(root)
   os.environ["OPENSCENE_DATA_ROOT"] = str(paths.openscene_data_root)
   os.environ["NUPLAN_MAPS_ROOT"] = str(paths.nuplan_maps_root)
   os.environ["NAVSIM_EXP_ROOT"] = str(paths.navsim_exp_root)

@@ -30,3 +30,20 @@ def test_paths_layout(paths, openscene_root):
   assert paths.synthetic_sensor_blobs("navhard_two_stage") == (
     openscene_root / "navhard_two_stage" / "sensor_blobs"
   )
+
+
+def test_a_world_layout_and_its_environment_round_trip(tmp_path):
+  paths = NavsimPaths.of_world(tmp_path)
+  assert paths.openscene_data_root == tmp_path / "openscene"
+  assert paths.nuplan_maps_root == tmp_path / "maps"
+  assert paths.navsim_exp_root == tmp_path / "exp"
+  assert NavsimPaths.of_world(tmp_path, tmp_path / "elsewhere").navsim_exp_root == (
+    tmp_path / "elsewhere"
+  )
+  env = paths.environment()
+  assert env == {
+    "OPENSCENE_DATA_ROOT": str(tmp_path / "openscene"),
+    "NUPLAN_MAPS_ROOT": str(tmp_path / "maps"),
+    "NAVSIM_EXP_ROOT": str(tmp_path / "exp"),
+  }
+  assert NavsimPaths.from_env(env) == paths

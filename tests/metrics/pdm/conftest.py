@@ -24,11 +24,7 @@ def world(tmp_path_factory):
     groups_per_log=2,
     pairs_per_group=2,
   )
-  paths = NavsimPaths(
-    openscene_data_root=root / "openscene",
-    nuplan_maps_root=root / "maps",
-    navsim_exp_root=root / "exp",
-  )
+  paths = NavsimPaths.of_world(root)
   return root, paths
 
 

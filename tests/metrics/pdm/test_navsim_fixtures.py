@@ -44,9 +44,7 @@ def scored(tmp_path_factory):
   for name in CONFIGS:
     cfg = json.loads((DATA / name / "config.json").read_text())
     work = tmp_path_factory.mktemp(name)
-    paths = NavsimPaths(
-      openscene_data_root=DATA / "openscene", nuplan_maps_root=DATA / "maps", navsim_exp_root=work
-    )
+    paths = NavsimPaths.of_world(DATA, work)
     split = resolve_split(DATA / "openscene" / "splits" / f"{cfg['split']}.yaml", paths)
     sets = {}
     for set_file in sorted((DATA / cfg["sets"]).glob("*.json")):

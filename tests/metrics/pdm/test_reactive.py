@@ -147,11 +147,7 @@ def test_two_stage_cli_reports_traffic(tmp_path):
     groups_per_log=1,
     pairs_per_group=1,
   )
-  paths = NavsimPaths(
-    openscene_data_root=root / "openscene",
-    nuplan_maps_root=root / "maps",
-    navsim_exp_root=root / "exp",
-  )
+  paths = NavsimPaths.of_world(root)
   split = resolve_split("synthetic_hard_two_stage", paths)
   loader = split.scene_loader(paths, sensors=False)
   preds = {}
