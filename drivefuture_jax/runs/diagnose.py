@@ -390,6 +390,16 @@ def by_family(
   return {f: float(np.nanmean(v)) for f, v in sorted(groups.items())}
 
 
+def family_counts(tokens: Sequence[str], labels: Mapping[str, str] | None) -> dict[str, int]:
+  """Tokens per scenario family (the `by_family` groups)."""
+  if not labels:
+    return {}
+  counts: dict[str, int] = {}
+  for t in tokens:
+    counts[labels.get(t, "unlabelled")] = counts.get(labels.get(t, "unlabelled"), 0) + 1
+  return dict(sorted(counts.items()))
+
+
 # ---------------------------------------------------------------------------------------------
 # The whole run
 
@@ -533,6 +543,8 @@ def diagnose_run(
         eps_rows.setdefault(k, []).append(np.asarray(v)[:, :n])
   has_future = np.concatenate(has_future)
   result["tokens_with_future"] = int(has_future.sum())
+  result["family_tokens"] = family_counts(tokens, labels)
+  result["token_list"] = list(tokens)
 
   if latent_rows:
     say("(a) future latents vs the encoded real future", flush=True)
@@ -641,6 +653,12 @@ def _f(x, digits: int = 3) -> str:
   return "-" if x is None or (isinstance(x, float) and not math.isfinite(x)) else f"{x:.{digits}f}"
 
 
+def _fam(result: Mapping[str, Any], family: str) -> str:
+  """A family's name with its token count, "cut_in (12)"."""
+  n = result.get("family_tokens", {}).get(family)
+  return family if n is None else f"{family} ({n})"
+
+
 def markdown_summary(result: Mapping[str, Any]) -> str:
   """The diagnostics as markdown tables (what diagnostics.md holds)."""
   lines = [
@@ -675,7 +693,7 @@ def markdown_summary(result: Mapping[str, Any]) -> str:
       lines += ["| family | gt | kin | null |", "|---|---|---|---|"]
       for fam in fams:
         vals = [lat[f"{n}_vs_teacher/cosine"]["by_family"].get(fam) for n in LATENTS]
-        lines.append(f"| {fam} | " + " | ".join(_f(v) for v in vals) + " |")
+        lines.append(f"| {_fam(result, fam)} | " + " | ".join(_f(v) for v in vals) + " |")
   else:
     lines.append("Not applicable: the run has no world model.")
   lines += ["", "## (b) Branch differences over the denoising steps", ""]
@@ -704,7 +722,7 @@ def markdown_summary(result: Mapping[str, Any]) -> str:
       lines += ["", "| family | kin | tw | guided |", "|---|---|---|---|"]
       for fam in eps["tw"]["by_family"]:
         vals = [eps[k]["by_family"][fam] for k in ("kin", "tw", "guided")]
-        lines.append(f"| {fam} | " + " | ".join(_f(v, 4) for v in vals) + " |")
+        lines.append(f"| {_fam(result, fam)} | " + " | ".join(_f(v, 4) for v in vals) + " |")
   else:
     lines.append("Not applicable: the planner ignores future latents.")
   fa = result.get("future_attention")
@@ -746,7 +764,9 @@ def markdown_summary(result: Mapping[str, Any]) -> str:
       lines += ["| family | " + " | ".join(gs) + " |", "|---" * (len(gs) + 1) + "|"]
       for fam in fams:
         lines.append(
-          f"| {fam} | " + " | ".join(_f(gs[n]["selected_by_family"].get(fam)) for n in gs) + " |"
+          f"| {_fam(result, fam)} | "
+          + " | ".join(_f(gs[n]["selected_by_family"].get(fam)) for n in gs)
+          + " |"
         )
   else:
     lines.append(result.get("guidance_scales_note", "Skipped."))
@@ -771,18 +791,17 @@ def write_plots(result: Mapping[str, Any], out: str | os.PathLike) -> list[pathl
     fig = Figure(figsize=(7, 3.5))
     ax = fig.subplots()
     names = sorted({k.split("/")[0] for k in lat})
-    ax.bar(range(len(names)), [lat[f"{n}/cosine"]["mean"] for n in names], color="tab:blue")
-    lo = [lat[f"{n}/cosine"]["mean"] - lat[f"{n}/cosine"]["q25"] for n in names]
-    hi = [lat[f"{n}/cosine"]["q75"] - lat[f"{n}/cosine"]["mean"] for n in names]
-    ax.errorbar(
-      range(len(names)),
-      [lat[f"{n}/cosine"]["mean"] for n in names],
-      [lo, hi],
-      fmt="none",
-      color="k",
-    )
+    cos = [lat[f"{n}/cosine"] for n in names]
+    ax.bar(range(len(names)), [c["median"] for c in cos], color="tab:blue")
+    # whiskers q25..q75 around the median (never negative, unlike around a skewed mean)
+    lo = [max(c["median"] - c["q25"], 0.0) for c in cos]
+    hi = [max(c["q75"] - c["median"], 0.0) for c in cos]
+    ax.errorbar(range(len(names)), [c["median"] for c in cos], [lo, hi], fmt="none", color="k")
+    ax.plot(range(len(names)), [c["mean"] for c in cos], "k^", ms=4, label="mean")
+    ax.axhline(0.0, color="grey", lw=0.5)
+    ax.legend(fontsize=8)
     ax.set_xticks(range(len(names)), names, rotation=30, ha="right", fontsize=8)
-    ax.set_ylabel("cosine (mean, q25-q75)")
+    ax.set_ylabel("cosine (median, q25-q75)")
     ax.set_title("(a) future latents vs the encoded future")
     save(fig, "latent_similarity.png")
   eps = result.get("eps")

@@ -131,6 +131,35 @@ def test_summaries():
   assert names["x0"].w_kin_max == 0 and names["x2"].w_tw_max == 2 * PFGSchedule().w_tw_max
 
 
+def test_summary_and_plots_of_skewed_numbers(tmp_path):
+  """A mean below the lower quartile (skewed cosines) still plots; families show their counts."""
+  cos = {"mean": -0.3, "q25": -0.2, "median": -0.1, "q75": 0.0, "n": 4, "by_family": {"a": -0.3}}
+  lat = {f"{n}_vs_teacher/{m}": cos for n in diagnose.LATENTS for m in ("cosine", "mse", "rel_mse")}
+  result = {
+    "workdir": "RUN",
+    "step": 3,
+    "split": "s",
+    "tokens": 4,
+    "model": {},
+    "family_tokens": {"a": 4},
+    "latents": lat,
+    "eps": None,
+    "alpha": {
+      **diagnose.alpha_curve(StepConfig(steps_per_epoch=2, total_epochs=5), 10),
+      "steps_per_epoch": 2,
+      "total_steps": 10,
+      "checkpoint_step": 3,
+      "alpha_at_checkpoint": 0.9,
+      "force_alpha_one": False,
+    },
+    "guidance_scales": None,
+  }
+  text = diagnose.markdown_summary(result)
+  assert "| a (4) | -0.300 | -0.300 | -0.300 |" in text
+  written = diagnose.write_plots(result, tmp_path)
+  assert sorted(p.name for p in written) == ["alpha.png", "latent_similarity.png"]
+
+
 def _saved_run(workdir, config, model, step):
   """A training run's folder (checkpoint, config.json, batch.json) holding `model` at `step`."""
   settings = build.train_settings(config)
@@ -152,7 +181,7 @@ def test_cli_writes_its_files(tiny_world, tmp_path, monkeypatch, config, fresh):
   args = ["--workdir", str(run), "--split", "synthetic_test", "--out", str(out)]
   assert diagnose.main([*args, "--max-tokens", "3", "--batch-size", "2", "--scales", "0,1"]) == 0
   result = json.loads((out / "diagnostics.json").read_text())
-  assert result["tokens"] == 3 and result["step"] == 1
+  assert result["tokens"] == 3 and result["step"] == 1 and len(result["token_list"]) == 3
   assert -1 <= result["latents"]["gt_vs_teacher/cosine"]["mean"] <= 1
   assert len(result["eps"]["kin"]["per_step"]) == config.sampler.num_steps
   assert result["alpha"]["alpha_at_checkpoint"] > 0.99
