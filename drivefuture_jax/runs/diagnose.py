@@ -61,7 +61,7 @@ from drivefuture_jax.diffusion.sampler import (
 from drivefuture_jax.diffusion.schedules import DDPMSchedule
 from drivefuture_jax.models.adapter import pooled_future_target
 from drivefuture_jax.models.drivefuture import DriveFuture
-from drivefuture_jax.models.trajectory_tokenizer import kinematic_rollout
+from drivefuture_jax.models.trajectory_tokenizer import kinematic_rollout, trajectory_to_action
 from drivefuture_jax.runs import build, explore
 from drivefuture_jax.runs.cache import open_feature_cache
 from drivefuture_jax.runs.evaluation import token_keys
@@ -176,6 +176,60 @@ def latent_comparison(model: DriveFuture, batch: Mapping[str, Array]) -> dict[st
     other = targets[b] if b in targets else z[b]
     for measure, v in latent_similarity(z[a], other).items():
       out[f"{a}_vs_{b}/{measure}"] = v
+  return out
+
+
+CONDITIONS = ("teacher", "gt", "kin", "null", "none")
+"""Planning conditions of `condition_losses`: the grounded teacher (the real future), the world
+model's latents for the three intents, and no future latent at all."""
+
+
+def condition_losses(
+  model: DriveFuture,
+  batch: Mapping[str, Array],
+  key: Array,
+  *,
+  schedule: DDPMSchedule,
+  num_draws: int = 4,
+) -> dict[str, Array]:
+  """(a, continued): the planner's denoising loss under each planning condition.
+
+  The training objective's ||eps - eps_hat||^2 with the same timesteps and noise for every
+  condition: under the teacher adapter(Z_hat_gt, Z_{t+T}) (what the real future is worth to
+  this planner, an oracle), Z_hat of the human, kinematic and null intents, and no future
+  latent ("none"). A teacher no better than "none" means the encoded future adds nothing the
+  planner uses.
+
+  Args:
+    model: a DriveFuture whose planner conditions on future latents.
+    batch: `images`, `status`, `ego_motion`, `trajectory`, `future_images`.
+    key: PRNG key of the timesteps and noise.
+    schedule: the DDPM schedule.
+    num_draws: (t, eps) draws per scene, averaged.
+
+  Returns:
+    condition -> (B,) mean squared noise error ("teacher" only with the adapter).
+  """
+  if not model.use_wm_to_dit:
+    raise DiagnosticsError("the planner ignores future latents: no planning condition to vary")
+  z = future_latents(
+    model, batch["images"], batch["status"], batch["ego_motion"], batch["trajectory"]
+  )
+  conditions = {"gt": z["gt"], "kin": z["kin"], "null": z["null"], "none": None}
+  targets = future_targets(model, z["gt"], batch["future_images"])
+  if "teacher" in targets:
+    conditions = {"teacher": targets["teacher"], **conditions}
+  a0 = trajectory_to_action(batch["trajectory"], model.traj_mean, model.traj_std)
+  b = a0.shape[0]
+  out = {name: jnp.zeros((b,), jnp.float32) for name in conditions}
+  for k in jax.random.split(key, num_draws):
+    k_t, k_eps = jax.random.split(k)
+    t = jax.random.randint(k_t, (b,), 0, schedule.num_train_timesteps)
+    eps = jax.random.normal(k_eps, a0.shape)
+    a_s = schedule.q_sample(a0, t, eps)
+    for name, cond in conditions.items():
+      eps_hat = model.planner(a_s, t, z["z_t"], cond)
+      out[name] = out[name] + jnp.mean((eps - eps_hat) ** 2, axis=(1, 2)) / num_draws
   return out
 
 
@@ -518,6 +572,10 @@ def diagnose_run(
     return latent_comparison(nnx.merge(graphdef, params), batch)
 
   @jax.jit
+  def losses(params, batch, key):
+    return condition_losses(nnx.merge(graphdef, params), batch, key, schedule=schedule)
+
+  @jax.jit
   def trace(params, batch, keys):
     m = nnx.merge(graphdef, params)
     z_t, _ = m.encode(batch["images"], batch["status"])
@@ -528,6 +586,7 @@ def diagnose_run(
 
   latent_rows: dict[str, list] = {}
   eps_rows: dict[str, list] = {}
+  loss_rows: dict[str, list] = {}
   has_future: list = []
   for chunk, batch in _batches(cache, tokens, settings.batch_size):
     n = len(chunk)
@@ -541,21 +600,31 @@ def diagnose_run(
       keys = token_keys(np.asarray(padded), settings.seed)
       for k, v in trace(planner.params, dev, keys).items():
         eps_rows.setdefault(k, []).append(np.asarray(v)[:, :n])
+      key = jax.random.fold_in(jax.random.key(settings.seed), len(has_future))
+      for k, v in losses(planner.params, dev, key).items():
+        loss_rows.setdefault(k, []).append(np.asarray(v)[:n])
   has_future = np.concatenate(has_future)
   result["tokens_with_future"] = int(has_future.sum())
+  fut_tokens = [t for t, h in zip(tokens, has_future, strict=True) if h]
   result["family_tokens"] = family_counts(tokens, labels)
   result["token_list"] = list(tokens)
 
   if latent_rows:
     say("(a) future latents vs the encoded real future", flush=True)
     per_token = {k: np.concatenate(v)[has_future] for k, v in latent_rows.items()}
-    fut_tokens = [t for t, h in zip(tokens, has_future, strict=True) if h]
     result["latents"] = {
       k: {**summarize(v), "by_family": by_family(fut_tokens, v, labels)}
       for k, v in per_token.items()
     }
   else:
     result["latents"] = None
+  result["condition_losses"] = None
+  if loss_rows:
+    per_token = {k: np.concatenate(v)[has_future] for k, v in loss_rows.items()}
+    result["condition_losses"] = {
+      k: {**summarize(v), "by_family": by_family(fut_tokens, v, labels)}
+      for k, v in per_token.items()
+    }
   if eps_rows:
     say("(b) branch differences over the denoising steps", flush=True)
     per_step = {k: np.concatenate(v, axis=1) for k, v in eps_rows.items()}  # (S, N)
@@ -696,6 +765,22 @@ def markdown_summary(result: Mapping[str, Any]) -> str:
         lines.append(f"| {_fam(result, fam)} | " + " | ".join(_f(v) for v in vals) + " |")
   else:
     lines.append("Not applicable: the run has no world model.")
+  cl = result.get("condition_losses")
+  if cl:
+    lines += [
+      "",
+      "Denoising loss ||eps - eps_hat||^2 of the planner under each condition (same timesteps "
+      "and noise; teacher = the real future through the adapter, an oracle; none = no future "
+      "latent):",
+      "",
+      "| condition | mean | q25 / median / q75 |",
+      "|---|---|---|",
+    ]
+    for name, v in cl.items():
+      lines.append(
+        f"| {name} | {_f(v['mean'], 4)} | {_f(v['q25'], 4)} / {_f(v['median'], 4)} / "
+        f"{_f(v['q75'], 4)} |"
+      )
   lines += ["", "## (b) Branch differences over the denoising steps", ""]
   eps = result.get("eps")
   if eps:

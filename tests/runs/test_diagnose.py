@@ -109,6 +109,30 @@ def test_zero_initialised_future_attention_makes_the_branches_equal(fresh, branc
   assert all(r["future_out_norm"] > 0 for r in diagnose.future_attention_norms(grown))
 
 
+def test_condition_losses_are_equal_until_the_future_attention_grows(config, fresh):
+  schedule = build.diffusion_schedule(config)
+  graphdef = nnx.graphdef(fresh)
+  batch = _batch(config, 2)
+
+  @jax.jit
+  def run(params):
+    m = nnx.merge(graphdef, params)
+    return diagnose.condition_losses(m, batch, jax.random.key(1), schedule=schedule, num_draws=2)
+
+  out = {k: np.asarray(v) for k, v in run(nnx.state(fresh)).items()}
+  assert set(out) == set(diagnose.CONDITIONS)
+  for name, v in out.items():
+    assert v.shape == (2,) and np.all(np.isfinite(v)) and np.all(v > 0), name
+    np.testing.assert_allclose(v, out["none"], rtol=1e-6)
+  grown = nnx.merge(graphdef, jax.tree.map(lambda x: x, nnx.state(fresh)))
+  rng = np.random.default_rng(1)
+  for blk in grown.planner.blocks:
+    kernel = blk.future_attn.out.kernel
+    kernel[...] = jnp.asarray(0.3 * rng.normal(size=kernel.shape), kernel.dtype)
+  out = {k: np.asarray(v) for k, v in run(nnx.state(grown)).items()}
+  assert not np.allclose(out["teacher"], out["none"], rtol=1e-3)
+
+
 def test_alpha_curve_falls_from_one_to_zero():
   cfg = StepConfig(steps_per_epoch=10, total_epochs=100)
   curve = diagnose.alpha_curve(cfg, 1000, num_points=50)
@@ -184,6 +208,8 @@ def test_cli_writes_its_files(tiny_world, tmp_path, monkeypatch, config, fresh):
   assert result["tokens"] == 3 and result["step"] == 1 and len(result["token_list"]) == 3
   assert -1 <= result["latents"]["gt_vs_teacher/cosine"]["mean"] <= 1
   assert len(result["eps"]["kin"]["per_step"]) == config.sampler.num_steps
+  assert set(result["condition_losses"]) == set(diagnose.CONDITIONS)
+  assert result["condition_losses"]["teacher"]["mean"] > 0
   assert result["alpha"]["alpha_at_checkpoint"] > 0.99
   assert set(result["guidance_scales"]) == {"x0", "x1"}
   for row in result["guidance_scales"].values():
