@@ -21,5 +21,5 @@ export OPENSCENE_DATA_ROOT="$WORLD/openscene" NUPLAN_MAPS_ROOT="$WORLD/maps" NAV
   --config.train.epochs=30 "$@"
 for seed in 0 1; do
   .venv/bin/python -m drivefuture_jax.runs.diagnose --workdir "$OUT/train/base/seed$seed" \
-    --split synthetic_test --out "$OUT/diagnostics/seed$seed"
+    --split synthetic_test --out "$OUT/diagnostics/seed$seed" --max-tokens 0
 done
