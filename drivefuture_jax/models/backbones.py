@@ -93,7 +93,7 @@ class Conv(nnx.Module):
       window_strides=(self.stride, self.stride),
       padding=((p, p), (p, p)),
       dimension_numbers=("NHWC", "HWIO", "NHWC"),
-      preferred_element_type=jnp.float32,
+      preferred_element_type=jnp.promote_types(self.dtype, jnp.float32),
     )
     if self.bias is not None:
       y = y + self.bias[...]

@@ -445,30 +445,40 @@ def _randomise_batch_norms(torch, model, seed, x):
   return model.eval()
 
 
-def _compare(torch, ref_model, ours, images, x) -> tuple[float, float]:
-  """(ours, torch float32) against torch in float64: max |diff| relative to max |reference|.
+def _compare(torch, ref_model, ours, images, x, path) -> tuple[float, float, float]:
+  """(ours, torch float32, ours in float64) against torch in float64: max |diff| / max |ref|.
 
   A deep random trunk on 64 x 96 images magnifies float32 rounding (the last stage has 2 x 3
   positions, so its batch norms subtract means much larger than their deviations): VoVNet-99's
-  own float32 run is ~1e-4 away from its float64 run. Both float32 computations are measured
-  against float64, and ours must be within 1e-4 or as close as torch's own float32 output.
+  own float32 run is ~1e-4 away from its float64 run. So the mapping itself is checked with
+  both sides computing in float64: the same file loaded into a float64 copy of our trunk must
+  give torch's float64 output to 1e-4 (only our output's float32 cast and the float32 constants
+  of the normalisation round). Our float32 run must then be within 1e-4 of it or as close as
+  torch's own float32 output.
   """
   with torch.no_grad():
     ref32 = ref_model.forward_features(x).numpy().transpose(0, 2, 3, 1)
     ref64 = copy.deepcopy(ref_model).double().forward_features(x.double())
   ref64 = ref64.numpy().transpose(0, 2, 3, 1)
   got = np.asarray(ours(jnp.asarray(images)))
-  assert got.shape == ref64.shape
+  with jax.enable_x64(True):
+    wide = nnx.eval_shape(lambda: type(ours)(rngs=nnx.Rngs(0), dtype=jnp.float64))
+    pretrained.load_backbone_weights(wide, path)
+    graphdef, state = nnx.split(wide)
+    wide = nnx.merge(graphdef, jax.tree.map(lambda a: jnp.asarray(a, jnp.float64), state))
+    got64 = np.asarray(wide(jnp.asarray(images, jnp.float64)))
+  assert got.shape == got64.shape == ref64.shape
   scale = np.abs(ref64).max()
-  rel, rel_torch = (float(np.abs(a - ref64).max() / scale) for a in (got, ref32))
+  rel, rel_torch, rel64 = (float(np.abs(a - ref64).max() / scale) for a in (got, ref32, got64))
   print(
-    f"max |diff| / max |ref|: ours {rel:.2e}, torch float32 {rel_torch:.2e} (scale {scale:.3g})"
+    f"max |diff| / max |ref|: ours {rel:.2e}, torch float32 {rel_torch:.2e}, ours in float64 "
+    f"{rel64:.2e} (scale {scale:.3g})"
   )
-  return rel, rel_torch
+  return rel, rel_torch, rel64
 
 
-def _close(rel: float, rel_torch: float) -> bool:
-  return rel < max(1e-4, 2.0 * rel_torch)
+def _close(rel: float, rel_torch: float, rel64: float) -> bool:
+  return rel64 < 1e-4 and rel < max(1e-4, 2.0 * rel_torch)
 
 
 def test_timm_resnet34_matches_pytorch(torch_timm, tmp_path):
@@ -481,7 +491,7 @@ def test_timm_resnet34_matches_pytorch(torch_timm, tmp_path):
   report = pretrained.load_backbone_weights(ours, tmp_path / "resnet34.pth")
   assert report.fmt == "timm" and not report.missing and not report.identity
   assert set(report.unused) == {"fc.weight", "fc.bias"}
-  assert _close(*_compare(torch, ref, ours, images, x))
+  assert _close(*_compare(torch, ref, ours, images, x, tmp_path / "resnet34.pth"))
 
 
 def test_timm_ese_vovnet99b_matches_pytorch(torch_timm, tmp_path):
@@ -502,7 +512,7 @@ def test_timm_ese_vovnet99b_matches_pytorch(torch_timm, tmp_path):
   }
   # timm's eSE sits in the last block of each stage only: the other 12 blocks get the identity.
   assert len(report.identity) == 2 * (16 - 4)
-  assert _close(*_compare(torch, ref, ours, images, x))
+  assert _close(*_compare(torch, ref, ours, images, x, tmp_path / "vovnet.pth"))
 
 
 def _timm_to_dd3d(name: str) -> str | None:
@@ -556,7 +566,7 @@ def test_dd3d_v2_99_matches_pytorch(torch_timm, tmp_path):
   assert (report.fmt, report.prefix) == ("dd3d", "backbone.bottom_up.")
   assert not report.missing and not report.identity
   assert set(report.unused) == {"backbone.fpn_output5.weight"}
-  assert _close(*_compare(torch, ref, ours, images, x))
+  assert _close(*_compare(torch, ref, ours, images, x, tmp_path / "dd3d_det_final.pth"))
 
 
 def test_reader_matches_torch_load(torch_timm, tmp_path):
