@@ -166,10 +166,11 @@ def scorer_table(folders: dict) -> list[str]:
     "| planner | " + " | ".join(f"{s} | Δ" for s in folders) + " |",
     "|---|" + "---|---|" * len(folders),
   ]
+  medoids = [unit_scores(arms["medoid"]) for arms in folders.values()]
   for name, folder, _, _ in SCORER_ARMS:
     cells = []
-    for arms in folders.values():
-      units, medoid = unit_scores(arms[folder]), unit_scores(arms["medoid"])
+    for arms, medoid in zip(folders.values(), medoids, strict=True):
+      units = unit_scores(arms[folder])
       shared = sorted(set(units) & set(medoid))
       values = np.array([[units[u] for u in shared]])
       reference = np.array([[medoid[u] for u in shared]])

@@ -59,6 +59,7 @@ from drivefuture_jax.diffusion.sampler import (
   tweedie_branch,
 )
 from drivefuture_jax.diffusion.schedules import DDPMSchedule
+from drivefuture_jax.metrics.pdm.aggregate import finite_or_none
 from drivefuture_jax.models.adapter import pooled_future_target
 from drivefuture_jax.models.drivefuture import DriveFuture
 from drivefuture_jax.models.trajectory_tokenizer import kinematic_rollout, trajectory_to_action
@@ -706,7 +707,7 @@ def _scale_section(planner, cache, tokens, split, settings, labels) -> dict[str,
 def _finite(x):
   """JSON-safe: NaN/inf floats become None."""
   if isinstance(x, float):
-    return x if math.isfinite(x) else None
+    return finite_or_none(x)
   if isinstance(x, dict):
     return {k: _finite(v) for k, v in x.items()}
   if isinstance(x, (list, tuple)):

@@ -288,12 +288,6 @@ def evaluate_planner(
         "(--workdir/--checkpoint), or candidates 'vocab' for the scorer alone"
       )
     plan_batch = scorer_planner(scorer_run)
-    selection = {"run": scorer_run.identity, "candidates": candidates}
-    summary_scorer = {
-      **selection,
-      "workdir": str(scorer_run.workdir.resolve()),
-      "step": scorer_run.step,
-    }
     planner = f"scorer:{scorer_run.workdir.resolve()} step {scorer_run.step}"
   else:
     loaded = load_trained_model(workdir, checkpoint, config)
@@ -307,16 +301,10 @@ def evaluate_planner(
           "scorer candidates 'vocab' ignore the planner's proposals: leave out "
           "--workdir/--checkpoint to evaluate the scorer alone"
         )
-      selection = {"run": scorer_run.identity, "candidates": candidates}
-      summary_scorer = {
-        **selection,
-        "workdir": str(scorer_run.workdir.resolve()),
-        "step": scorer_run.step,
-      }
       vocab = scorer_run.vocabulary
       if progress:
         print(
-          f"selection: scorer {selection['run']} over {candidates} "
+          f"selection: scorer {scorer_run.identity} over {candidates} "
           f"({0 if vocab is None else vocab.size} inference vocabulary entries scored along)",
           flush=True,
         )
@@ -324,6 +312,13 @@ def evaluate_planner(
       raise ValueError("scorer_candidates needs a scorer run (--scorer)")
     plan_batch = model_planner(loaded, config, scorer_run, candidates or "proposals")
     planner = f"{loaded.workdir.resolve()} step {loaded.step}"
+  if scorer_run is not None:
+    selection = {"run": scorer_run.identity, "candidates": candidates}
+    summary_scorer = {
+      **selection,
+      "workdir": str(scorer_run.workdir.resolve()),
+      "step": scorer_run.step,
+    }
   cache = open_feature_cache(config, split, progress=progress)
   identity = {
     "planner": planner,
