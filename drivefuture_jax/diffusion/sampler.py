@@ -27,6 +27,7 @@ tokens, K future-latent tokens, D width, H heads, Dh head width.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Protocol
 
 import jax
@@ -501,6 +502,19 @@ def make_sample_fn(graphdef: nnx.GraphDef, *, schedule: DDPMSchedule, config: Sa
     config: sampler settings (static); `weights=None` samples under `config.guidance`.
   """
   default_weights = step_weights(config.guidance, config.num_steps)
+  run = _sample_program(graphdef, schedule, config)
+
+  def sample(params, images, status, ego_motion, keys, weights: StepWeights | None = None):
+    weights = default_weights if weights is None else weights
+    return run(params, images, status, ego_motion, keys, weights)
+
+  return sample
+
+
+@functools.lru_cache(maxsize=16)
+def _sample_program(graphdef: nnx.GraphDef, schedule: DDPMSchedule, config: SamplerConfig):
+  """The jitted encode-and-sample of `make_sample_fn`, kept per process: samplers made again
+  for the same model and settings (each evaluation, each notebook cell) reuse its programs."""
 
   @jax.jit
   def run(params, images, status, ego_motion, keys, weights):
@@ -508,8 +522,4 @@ def make_sample_fn(graphdef: nnx.GraphDef, *, schedule: DDPMSchedule, config: Sa
     z_t, _ = model.encode(images, status)
     return pfg_sample(model, z_t, ego_motion, keys, weights, schedule=schedule, config=config)
 
-  def sample(params, images, status, ego_motion, keys, weights: StepWeights | None = None):
-    weights = default_weights if weights is None else weights
-    return run(params, images, status, ego_motion, keys, weights)
-
-  return sample
+  return run

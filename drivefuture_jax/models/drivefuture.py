@@ -9,7 +9,8 @@ config's `model` section onto them).
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import functools
+from collections.abc import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -145,9 +146,28 @@ def build_model(*, seed: int = 0, **kwargs) -> DriveFuture:
   Eager initialisation dispatches every random initialiser separately (seconds per new shape on
   CPU); tracing the constructor once under `jax.jit` costs one compilation instead, and the
   RngBitGenerator-based key (`unsafe_rbg`) compiles several times faster than threefry for the
-  hundreds of initialisers. Initial values depend on the seed (and may differ across backends).
+  hundreds of initialisers. The program takes the seed as an argument and is kept per set of
+  arguments, so building the same model again in a process (another seed, a resumed run, an
+  evaluation after training) runs it without tracing. Initial values depend on the seed (and may
+  differ across backends).
   """
-  make = lambda: DriveFuture(**kwargs, rngs=nnx.Rngs(jax.random.key(seed, impl="unsafe_rbg")))
-  graphdef, _ = nnx.split(nnx.eval_shape(make))
-  params = jax.jit(lambda: nnx.split(make())[1])()
-  return nnx.merge(graphdef, params)
+  try:
+    key = tuple(sorted(kwargs.items()))
+    hash(key)
+  except TypeError:  # an unhashable argument (a list): build without keeping the program
+    graphdef, init = _initialiser.__wrapped__(tuple(kwargs.items()))
+  else:
+    graphdef, init = _initialiser(key)
+  return nnx.merge(graphdef, init(jnp.asarray(seed, jnp.uint32)))
+
+
+@functools.lru_cache(maxsize=16)
+def _initialiser(items: tuple) -> tuple[nnx.GraphDef, Callable]:
+  """(graphdef, jitted `init(seed) -> params`) of `DriveFuture(**dict(items))`."""
+  kwargs = dict(items)
+
+  def make(seed):
+    return DriveFuture(**kwargs, rngs=nnx.Rngs(jax.random.key(seed, impl="unsafe_rbg")))
+
+  graphdef, _ = nnx.split(nnx.eval_shape(lambda: make(0)))
+  return graphdef, jax.jit(lambda seed: nnx.split(make(seed))[1])

@@ -205,7 +205,6 @@ class Planner:
   config: ml_collections.ConfigDict
   source: str
   step: int | None = None
-  _samplers: dict = dataclasses.field(default_factory=dict, repr=False)
 
   @property
   def model(self):
@@ -230,17 +229,14 @@ class Planner:
 
   def sampler(self, num_proposals: int, num_steps: int, method: str):
     """`make_sample_fn`'s `(params, images, status, ego_motion, keys, weights) -> SamplerOutput`
-    with the trace, one per (P, S, method): every schedule reuses its compiled program."""
-    key = (num_proposals, num_steps, method)
-    if key not in self._samplers:
-      config = SamplerConfig(
-        num_proposals=num_proposals,
-        num_steps=num_steps,
-        stepper=stepper_from_name(method),
-        trace=True,
-      )
-      self._samplers[key] = make_sample_fn(self.graphdef, schedule=self.diffusion, config=config)
-    return self._samplers[key]
+    with the trace: every schedule of one (P, S, method) reuses its compiled program."""
+    config = SamplerConfig(
+      num_proposals=num_proposals,
+      num_steps=num_steps,
+      stepper=stepper_from_name(method),
+      trace=True,
+    )
+    return make_sample_fn(self.graphdef, schedule=self.diffusion, config=config)
 
 
 def load_trained_model(workdir: str | os.PathLike, config=None, *, use_ema: bool = True) -> Planner:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import json
 import logging
 import pathlib
@@ -202,6 +203,38 @@ def _first_non_finite(pending: list[tuple[int, dict]]) -> tuple[int, str] | None
   return None
 
 
+@functools.lru_cache(maxsize=8)
+def _compiled_steps(
+  graphdef: nnx.GraphDef,
+  settings: TrainSettings,
+  steps_per_epoch: int,
+  schedule: DDPMSchedule,
+  loss: LossConfig,
+  replicated: jax.sharding.Sharding,
+):
+  """(optimizer, jitted train step, jitted eval step) of a run's static settings.
+
+  Kept per process: a second run of the same model and settings (a resume, another workdir,
+  the next row of a sweep) calls the programs the first one traced and compiled.
+  """
+  optimizer, lr_schedule = settings.make_optimizer(steps_per_epoch)
+  step_cfg = settings.step_config(steps_per_epoch)
+  train_step = jax.jit(
+    make_train_step(
+      graphdef,
+      optimizer=optimizer,
+      lr_schedule=lr_schedule,
+      schedule=schedule,
+      loss_cfg=loss,
+      step_cfg=step_cfg,
+    ),
+    donate_argnums=0,
+    out_shardings=(replicated, replicated),
+  )
+  eval_step = jax.jit(make_eval_step(graphdef, schedule=schedule, loss_cfg=loss, step_cfg=step_cfg))
+  return optimizer, train_step, eval_step
+
+
 def run_training(
   workdir: str | pathlib.Path,
   make_data: Callable[[jax.sharding.Sharding, int], TrainData],
@@ -252,8 +285,12 @@ def run_training(
     total_steps = min(total_steps, max_steps)
 
   graphdef, params = nnx.split(init_model())
-  optimizer, lr_schedule = t.make_optimizer(steps_per_epoch)
   replicated = mesh_lib.replicated(mesh)
+  optimizer, train_step, eval_step = _compiled_steps(
+    graphdef, t, steps_per_epoch, schedule, loss, replicated
+  )
+  if val_data is None:
+    eval_step = None
   state = TrainState.create(params, optimizer, seed=t.seed, ema=t.ema_decay > 0)
   state = jax.device_put(state, replicated)
 
@@ -278,26 +315,6 @@ def run_training(
       print(f"{sizes.describe()}; {steps_per_epoch} micro-steps per epoch", flush=True)
   log.info("%s; %d micro-steps per epoch", sizes.describe(), steps_per_epoch)
 
-  train_step = jax.jit(
-    make_train_step(
-      graphdef,
-      optimizer=optimizer,
-      lr_schedule=lr_schedule,
-      schedule=schedule,
-      loss_cfg=loss,
-      step_cfg=t.step_config(steps_per_epoch),
-    ),
-    donate_argnums=0,
-    out_shardings=(replicated, replicated),
-  )
-
-  eval_step = None
-  if val_data is not None:
-    eval_step = jax.jit(
-      make_eval_step(
-        graphdef, schedule=schedule, loss_cfg=loss, step_cfg=t.step_config(steps_per_epoch)
-      )
-    )
   val_key = jax.random.key(t.seed + 1)
 
   def validate() -> dict[str, float]:

@@ -10,6 +10,7 @@ import pytest
 from flax import nnx
 
 from drivefuture_jax.data.maps import get_map
+from drivefuture_jax.diffusion import sampler as sampler_lib
 from drivefuture_jax.diffusion.guidance import PFGSchedule, progress
 from drivefuture_jax.diffusion.sampler import (
   SamplerConfig,
@@ -84,6 +85,7 @@ def test_sample_with_schedule_matches_the_sampler(planner):
   np.testing.assert_array_equal(out.selected_index, reference.selected_index)
   assert isinstance(out.trace, SamplerTrace)
   chex.assert_trees_all_close(out.trace, jax.tree.map(np.asarray, reference.trace), atol=1e-4)
+  programs = sampler_lib._sample_program.cache_info()
   off = explore.sample_with_schedule(
     planner,
     batch,
@@ -95,7 +97,8 @@ def test_sample_with_schedule_matches_the_sampler(planner):
   )
   assert not np.allclose(off.proposals, out.proposals, atol=1e-3)
   np.testing.assert_array_equal(off.trace.w_kin, 0.0)
-  assert len(planner._samplers) == 1  # one compiled sampler for both schedules
+  # one compiled sampler for both schedules: the second made no new program
+  assert sampler_lib._sample_program.cache_info().misses == programs.misses
 
   fig = plots.plot_denoising_trace(
     **explore.denoising_trace(planner, out, 0),
