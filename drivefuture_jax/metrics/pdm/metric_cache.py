@@ -157,15 +157,20 @@ REACTIVE_FIELDS = (
 )
 _SCALARS = ("token", "log_name", "version", "scene_type", "timestamp_us")
 _RASTERS = ("lanes", "drivable")
-_RASTER_FIELDS = ("edges", "bbox", "origin", "resolution", "interior", "boundary")
+_RASTER_FIELDS = ("edges", "bbox", "origin", "resolution")
+_RASTER_BITS = ("interior", "boundary")
+"""The bit rasters, stored sparse: `.shape`, `.index` (flat indices of the non-zero words,
+uint32) and `.bits` (those words). Few cells of a map raster hold any polygon, so the dense
+words are 1.3 MB each and cost most of a load's time to decompress."""
 
-CACHE_FORMAT = 3
+CACHE_FORMAT = 4
 """Version of what a cache holds; caches of another format are rebuilt (`cache_format`).
 
 1: caches without a format stamp. 2: NAVSIM's observation rules (tracks interpolated across
 gaps, single sightings repeated for every class, v1 keeps agents overlapping the ego at t = 0),
 PDM-Closed scored against its own observation, reactive paths as nuPlan builds them.
 3: PDM-Closed as NAVSIM's `PDMGenerator` builds it, 51 poses (5 s), NAVSIM's LQR fit.
+4: the same contents, the map rasters' bit words stored sparse (loads 3x faster).
 """
 
 
@@ -190,6 +195,12 @@ def save_metric_cache(cache: MetricCache, path: str | os.PathLike) -> None:
     if f.name in _RASTERS:
       for rf in _RASTER_FIELDS:
         arrays[f"{f.name}.{rf}"] = np.asarray(getattr(value, rf))
+      for rf in _RASTER_BITS:
+        words = np.asarray(getattr(value, rf))
+        index = np.flatnonzero(words)
+        arrays[f"{f.name}.{rf}.shape"] = np.asarray(words.shape, np.int64)
+        arrays[f"{f.name}.{rf}.index"] = index.astype(np.uint32)
+        arrays[f"{f.name}.{rf}.bits"] = words.reshape(-1)[index]
     else:
       arrays[f.name] = np.asarray(value)
   path = os.fspath(path)
@@ -222,6 +233,11 @@ def load_metric_cache(path: str | os.PathLike) -> MetricCache:
       if f.name in _RASTERS:
         r = {rf: values[f"{f.name}.{rf}"] for rf in _RASTER_FIELDS}
         r["resolution"] = float(r["resolution"])
+        for rf in _RASTER_BITS:
+          name = f"{f.name}.{rf}"
+          words = np.zeros(tuple(int(n) for n in values[f"{name}.shape"]), np.uint64)
+          words.reshape(-1)[values[f"{name}.index"]] = values[f"{name}.bits"]
+          r[rf] = words
         kwargs[f.name] = geometry.PolygonRaster(**r)
       elif f.name in REACTIVE_FIELDS:
         kwargs[f.name] = values.get(f.name)
@@ -232,6 +248,8 @@ def load_metric_cache(path: str | os.PathLike) -> MetricCache:
         kwargs[f.name] = values[f.name]
   except KeyError as e:
     raise ValueError(f"{path}: metric cache lacks field {e}; rebuild it with this version") from e
+  except (IndexError, ValueError) as e:  # sparse raster words that do not fit their shape
+    raise ValueError(f"{path}: not a readable metric cache ({e}); delete it and rebuild") from e
   kwargs["scene_type"] = int(kwargs["scene_type"])
   kwargs["timestamp_us"] = int(kwargs["timestamp_us"])
   return MetricCache(**kwargs)
