@@ -1,5 +1,10 @@
 """train.py as a user runs it: a real process killed mid-epoch with SIGTERM, resumed, and
-bit-identical to an uninterrupted run; then evaluate.py on the result writes every output."""
+bit-identical to an uninterrupted run; then evaluate.py on the result writes every output.
+
+The uninterrupted run trains in this process (`runs.training.train`, what train.py calls), and
+evaluate.py's argument and refusal checks call its `main` here as well: one process of each
+command line stays, the rest reuse this process's compiled programs.
+"""
 
 import json
 import os
@@ -15,7 +20,11 @@ import pytest
 from drivefuture_jax.data.paths import NavsimPaths
 from drivefuture_jax.data.stats import NAVTRAIN_STATS, trajectory_stats
 from drivefuture_jax.runs.configs import load_config
-from tests.conftest import ROOT, TINY_CONFIG
+from drivefuture_jax.runs.training import train
+from tests.conftest import ROOT, TINY_CONFIG, tiny_config
+
+sys.path.insert(0, str(ROOT))
+import evaluate  # noqa: E402
 
 pytestmark = pytest.mark.slow
 
@@ -61,7 +70,10 @@ def runs(tiny_world, tmp_path_factory):
   base = tmp_path_factory.mktemp("runs")
   env = _env(tiny_world)
   full = base / "full"
-  subprocess.run(_train_cmd(full), env=env, check=True, cwd=ROOT, capture_output=True, timeout=600)
+  with pytest.MonkeyPatch.context() as mp:
+    for key, value in tiny_world.items():
+      mp.setenv(key, value)
+    train(tiny_config(["train.epochs=3"]), full, progress=False)
 
   killed = base / "killed"
   proc = subprocess.Popen(
@@ -77,6 +89,23 @@ def runs(tiny_world, tmp_path_factory):
     _train_cmd(killed), env=env, check=True, cwd=ROOT, capture_output=True, timeout=600
   )
   return {"full": full, "killed": killed, "stopped_at": stopped_at, "kill_output": out, "env": env}
+
+
+@pytest.fixture
+def evaluate_main(runs, monkeypatch, capsys):
+  """`evaluate_main(*args) -> (exit status, stderr)`: evaluate.py's `main` in this process."""
+  for key in ("OPENSCENE_DATA_ROOT", "NUPLAN_MAPS_ROOT", "NAVSIM_EXP_ROOT"):
+    monkeypatch.setenv(key, runs["env"][key])
+
+  def run(*args):
+    capsys.readouterr()
+    try:
+      code = evaluate.main(["--no-progress", "--workers", "1", *map(str, args)])
+    except SystemExit as e:  # argparse's refusals
+      code = e.code
+    return code, capsys.readouterr().err
+
+  return run
 
 
 def test_sigterm_saves_and_resume_is_bit_identical(runs):
@@ -123,30 +152,29 @@ def test_evaluate_writes_every_output(runs):
   assert len(list((out / "plots").glob("*.png"))) == 2
 
 
-def test_evaluate_a_trained_run_on_a_split_given_as_a_yaml_path(runs, tmp_path):
+def test_evaluate_a_trained_run_on_a_split_given_as_a_yaml_path(runs, evaluate_main, tmp_path):
   # The feature cache names builds by the split's resolved name (the file's stem): a split given
   # as a path must find the build it has just made.
   split = tmp_path / "hand_written.yaml"
   split.write_text("data_split: synthetic_test\nnum_history_frames: 4\nnum_future_frames: 8\n")
   out = tmp_path / "out"
-  args = ["--split", str(split), "--workdir", str(runs["full"]), "--output", str(out)]
-  res = _evaluate(runs, *args, "--num-plots", "0", "--workers", "1")
-  assert res.returncode == 0, res.stderr[-3000:]
+  code, err = evaluate_main("--split", split, "--workdir", runs["full"], "--output", out)
+  assert code == 0, err[-3000:]
   summary = json.loads((out / "summary.json").read_text())
   assert summary["tokens"] > 0 and summary["valid"] == summary["tokens"]
 
 
 @pytest.mark.parametrize("source", ["model", "baseline"])
-def test_evaluate_passes_the_traffic_choice_on(runs, tmp_path, source):
+def test_evaluate_passes_the_traffic_choice_on(runs, evaluate_main, tmp_path, source):
   # synthetic_test is one-stage (log replay by default): --traffic must reach the scorer.
   out = tmp_path / "out"
-  args = ["--split", "synthetic_test", "--output", str(out), "--traffic", "reactive_idm"]
+  args = ["--split", "synthetic_test", "--output", out, "--traffic", "reactive_idm"]
   if source == "model":
-    args += ["--workdir", str(runs["full"])]
+    args += ["--workdir", runs["full"]]
   else:
     args += ["--baseline", "constant_velocity", "--config", TINY_CONFIG]
-  res = _evaluate(runs, *args, "--num-plots", "0", "--workers", "1")
-  assert res.returncode == 0, res.stderr[-3000:]
+  code, err = evaluate_main(*args, "--num-plots", "0")
+  assert code == 0, err[-3000:]
   assert json.loads((out / "summary.json").read_text())["traffic"] == "reactive_idm"
 
 
@@ -158,30 +186,30 @@ def test_evaluate_passes_the_traffic_choice_on(runs, tmp_path, source):
     (["--split", "no_such_split"], "no_such_split"),
   ],
 )
-def test_clear_errors(runs, args, message, tmp_path):
+def test_clear_errors(runs, evaluate_main, args, message, tmp_path):
   base = ["--split", "synthetic_test", "--workdir", str(runs["full"])]
   if args[0] == "--split":
     base = base[2:]
   elif args[0] in ("--workdir", "--checkpoint"):
     base = base[:2]
-  res = _evaluate(runs, *base, *args, "--output", str(tmp_path / "out"), timeout=300)
-  assert res.returncode == 2, res.stderr[-2000:]
-  assert message in res.stderr
+  code, err = evaluate_main(*base, *args, "--output", tmp_path / "out")
+  assert code == 2, err[-2000:]
+  assert message in err
 
 
-def test_config_that_does_not_match_the_checkpoint(runs, tmp_path):
-  config = str(ROOT / "configs" / "demo.py")  # the demo's widths, not the tiny run's
-  args = ["--split", "synthetic_test", "--workdir", str(runs["full"]), "--config", config]
-  res = _evaluate(runs, *args, "--output", str(tmp_path / "out"), timeout=300)
-  assert res.returncode == 2
-  assert "differs from the one" in res.stderr and "model.d_model" in res.stderr
+def test_config_that_does_not_match_the_checkpoint(runs, evaluate_main, tmp_path):
+  config = ROOT / "configs" / "demo.py"  # the demo's widths, not the tiny run's
+  args = ["--split", "synthetic_test", "--workdir", runs["full"], "--config", config]
+  code, err = evaluate_main(*args, "--output", tmp_path / "out")
+  assert code == 2
+  assert "differs from the one" in err and "model.d_model" in err
 
 
-def test_resume_into_a_folder_of_other_settings_is_refused(runs):
+def test_resume_into_a_folder_of_other_settings_is_refused(runs, evaluate_main):
   out = runs["full"] / "eval_settings"
-  args = ["--split", "synthetic_test", "--workdir", str(runs["full"]), "--output", str(out)]
-  first = _evaluate(runs, *args, "--num-plots", "0")
-  assert first.returncode == 0, first.stderr[-2000:]
-  other = _evaluate(runs, *args, "--num-plots", "0", "--config.sampler.use_dspcfg=False")
-  assert other.returncode == 2
-  assert "holds results of another evaluation (differs in sampler)" in other.stderr
+  args = ["--split", "synthetic_test", "--workdir", runs["full"], "--output", out]
+  code, err = evaluate_main(*args, "--num-plots", "0")
+  assert code == 0, err[-2000:]
+  code, err = evaluate_main(*args, "--num-plots", "0", "--config.sampler.use_dspcfg=False")
+  assert code == 2
+  assert "holds results of another evaluation (differs in sampler)" in err

@@ -40,15 +40,19 @@ def _number(text) -> float:
 @pytest.fixture(scope="module")
 def scored(tmp_path_factory):
   """Scores every configuration's trajectory sets once: {config: (config, {set: rows}, root)}."""
-  out = {}
+  out, works = {}, {}
   for name in CONFIGS:
     cfg = json.loads((DATA / name / "config.json").read_text())
-    work = tmp_path_factory.mktemp(name)
+    # Configurations of one version and split share their metric caches, as NAVSIM's do.
+    where = (cfg["version"], cfg["split"])
+    if where not in works:
+      works[where] = tmp_path_factory.mktemp("_".join(where))
+    work = works[where]
     paths = NavsimPaths.of_world(DATA, work)
     split = resolve_split(DATA / "openscene" / "splits" / f"{cfg['split']}.yaml", paths)
     sets = {}
     for set_file in sorted((DATA / cfg["sets"]).glob("*.json")):
-      folder = work / set_file.stem
+      folder = work / name / set_file.stem
       score_predictions(
         split,
         load_predictions(set_file),
