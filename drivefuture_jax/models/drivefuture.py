@@ -151,23 +151,33 @@ def build_model(*, seed: int = 0, **kwargs) -> DriveFuture:
   evaluation after training) runs it without tracing. Initial values depend on the seed (and may
   differ across backends).
   """
-  try:
-    key = tuple(sorted(kwargs.items()))
-    hash(key)
-  except TypeError:  # an unhashable argument (a list): build without keeping the program
-    graphdef, init = _initialiser.__wrapped__(tuple(kwargs.items()))
-  else:
-    graphdef, init = _initialiser(key)
+  graphdef, _, init = _programs(kwargs)
   return nnx.merge(graphdef, init(jnp.asarray(seed, jnp.uint32)))
 
 
+def abstract_model(**kwargs) -> tuple[nnx.GraphDef, nnx.State]:
+  """(graphdef, parameter shapes and dtypes) of `DriveFuture(**kwargs)`, nothing initialised:
+  the target a checkpoint restores into, or a model to trace with `jax.eval_shape`."""
+  graphdef, abstract, _ = _programs(kwargs)
+  return graphdef, jax.tree.map(lambda x: x, abstract)  # a fresh State: callers may edit it
+
+
+def _programs(kwargs: dict) -> tuple[nnx.GraphDef, nnx.State, Callable]:
+  try:
+    key = tuple(sorted(kwargs.items()))
+    hash(key)
+  except TypeError:  # an unhashable argument (a list): trace without keeping the result
+    return _initialiser.__wrapped__(tuple(kwargs.items()))
+  return _initialiser(key)
+
+
 @functools.lru_cache(maxsize=16)
-def _initialiser(items: tuple) -> tuple[nnx.GraphDef, Callable]:
-  """(graphdef, jitted `init(seed) -> params`) of `DriveFuture(**dict(items))`."""
+def _initialiser(items: tuple) -> tuple[nnx.GraphDef, nnx.State, Callable]:
+  """(graphdef, abstract params, jitted `init(seed) -> params`) of `DriveFuture(**dict(items))`."""
   kwargs = dict(items)
 
   def make(seed):
     return DriveFuture(**kwargs, rngs=nnx.Rngs(jax.random.key(seed, impl="unsafe_rbg")))
 
-  graphdef, _ = nnx.split(nnx.eval_shape(lambda: make(0)))
-  return graphdef, jax.jit(lambda seed: nnx.split(make(seed))[1])
+  graphdef, abstract = nnx.split(nnx.eval_shape(lambda: make(0)))
+  return graphdef, abstract, jax.jit(lambda seed: nnx.split(make(seed))[1])

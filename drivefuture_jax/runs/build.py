@@ -92,6 +92,11 @@ def build_model(config: ml_collections.ConfigDict, *, seed: int | None = None):
   return drivefuture.build_model(seed=config.seed if seed is None else seed, **model_kwargs(config))
 
 
+def abstract_model(config: ml_collections.ConfigDict) -> tuple[Any, Any]:
+  """(graphdef, abstract params) of the `model` section's model, without initialising it."""
+  return drivefuture.abstract_model(**model_kwargs(config))
+
+
 def diffusion_schedule(config: ml_collections.ConfigDict) -> DDPMSchedule:
   """The DDPM schedule of the `diffusion` section."""
   d = config.diffusion

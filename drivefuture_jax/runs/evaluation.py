@@ -20,6 +20,7 @@ so a rerun continues where an interrupted one stopped. Each token's noise comes 
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import pathlib
@@ -49,7 +50,7 @@ from drivefuture_jax.runs.scorer_training import (
   check_scorer_inputs,
   load_trained_scorer,
 )
-from drivefuture_jax.scorer.select import check_candidates, score_proposals
+from drivefuture_jax.scorer.select import SelectionWeights, check_candidates, score_proposals
 from drivefuture_jax.training import mesh as mesh_lib
 
 BASELINES = ("constant_velocity", "kinematic", "human")
@@ -178,16 +179,22 @@ def scorer_selection(scorer: LoadedScorer, candidates: str):
   """`pick(images, status, proposals) -> ProposalScores`: the scorer's jitted choice."""
   check_candidates(candidates)
   vocabulary = None if scorer.vocabulary is None else jnp.asarray(scorer.vocabulary.poses)
-  weights = scorer.settings.selection
+  run = _selection_program(scorer.graphdef, candidates, scorer.settings.selection)
+  return lambda images, status, proposals: run(scorer.params, images, status, proposals, vocabulary)
+
+
+@functools.lru_cache(maxsize=8)
+def _selection_program(graphdef: nnx.GraphDef, candidates: str, weights: SelectionWeights):
+  """The jitted `score_proposals` of a scorer structure, kept per process (as the sampler's)."""
 
   @jax.jit
   def run(params, images, status, proposals, vocabulary):
-    model = nnx.merge(scorer.graphdef, params)
+    model = nnx.merge(graphdef, params)
     return score_proposals(
       model, images, status, proposals, vocabulary, candidates=candidates, weights=weights
     )
 
-  return lambda images, status, proposals: run(scorer.params, images, status, proposals, vocabulary)
+  return run
 
 
 def scorer_planner(scorer: LoadedScorer):

@@ -16,7 +16,6 @@ import pathlib
 import ml_collections
 from flax import nnx
 
-from drivefuture_jax.models.drivefuture import DriveFuture
 from drivefuture_jax.runs import build
 from drivefuture_jax.runs.configs import load_run_config
 from drivefuture_jax.training.checkpointing import CheckpointError, check_config_matches
@@ -75,7 +74,7 @@ def load_trained_model(
     config.model.traj_mean = tuple(saved.model.traj_mean)
     config.model.traj_std = tuple(saved.model.traj_std)
     check_config_matches(run, build.record(config))
-  graphdef, abstract_params = abstract_model(config)
+  graphdef, abstract_params = build.abstract_model(config)
   params, step = restore_params(
     run, abstract_params, build.train_settings(config), step=step, use_ema=use_ema
   )
@@ -86,12 +85,6 @@ def has_checkpoint(workdir: str | pathlib.Path) -> bool:
   """Whether `workdir` holds at least one checkpoint (`checkpoints/<step>`)."""
   ckpt = pathlib.Path(workdir) / "checkpoints"
   return ckpt.is_dir() and any(p.name.isdigit() for p in ckpt.iterdir())
-
-
-def abstract_model(config: ml_collections.ConfigDict) -> tuple[nnx.GraphDef, nnx.State]:
-  """(graphdef, abstract params) of the config's model, without initialising it."""
-  kwargs = build.model_kwargs(config)
-  return nnx.split(nnx.eval_shape(lambda: DriveFuture(**kwargs, rngs=nnx.Rngs(0))))
 
 
 def warm_start_params(

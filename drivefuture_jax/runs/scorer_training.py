@@ -55,7 +55,11 @@ from drivefuture_jax.runs import build
 from drivefuture_jax.runs.cache import open_feature_cache
 from drivefuture_jax.runs.configs import load_run_config
 from drivefuture_jax.runs.scorer import ScorerSettings, scorer_settings
-from drivefuture_jax.scorer.model import ScorerModel, ScorerModelConfig, build_scorer
+from drivefuture_jax.scorer.model import (
+  ScorerModelConfig,
+  abstract_scorer,
+  build_scorer,
+)
 from drivefuture_jax.scorer.targets import TargetStore, build_targets, default_targets_dir
 from drivefuture_jax.scorer.training import ScorerData, scorer_optimizer, train_scorer
 from drivefuture_jax.scorer.vocab import (
@@ -184,8 +188,7 @@ def _trajectory_source(cache: FeatureCache, split: str, paths: NavsimPaths, prog
 
 def _abstract_state(model_config: ScorerModelConfig, settings: ScorerSettings):
   """(graphdef, abstract TrainState) of the scorer, without initialising it."""
-  make = lambda: ScorerModel(model_config, rngs=nnx.Rngs(jax.random.key(0, impl="unsafe_rbg")))
-  graphdef, params = nnx.split(nnx.eval_shape(make))
+  graphdef, params = abstract_scorer(model_config)
   optimizer = scorer_optimizer(settings.train)
   state = jax.eval_shape(
     lambda p: TrainState.create(p, optimizer, seed=settings.train.seed, ema=False), params

@@ -40,6 +40,8 @@ Shapes by name: B scenes, K candidates, T10 = 40 poses, N scene tokens, D width,
 from __future__ import annotations
 
 import dataclasses
+import functools
+from collections.abc import Callable
 from typing import Literal
 
 import flax.struct
@@ -383,11 +385,23 @@ class ScorerModel(nnx.Module):
 
 
 def build_scorer(config: ScorerModelConfig, *, seed: int = 0) -> ScorerModel:
-  """Builds the scorer with its initialisers compiled as one XLA program (as `build_model`)."""
-  make = lambda: ScorerModel(config, rngs=nnx.Rngs(jax.random.key(seed, impl="unsafe_rbg")))
-  graphdef, _ = nnx.split(nnx.eval_shape(make))
-  params = jax.jit(lambda: nnx.split(make())[1])()
-  return nnx.merge(graphdef, params)
+  """Builds the scorer with its initialisers compiled as one XLA program, the seed an argument
+  and the program kept per config (as `build_model`)."""
+  graphdef, _, init = _initialiser(config)
+  return nnx.merge(graphdef, init(jnp.asarray(seed, jnp.uint32)))
+
+
+def abstract_scorer(config: ScorerModelConfig) -> tuple[nnx.GraphDef, nnx.State]:
+  """(graphdef, parameter shapes and dtypes) of the scorer, nothing initialised."""
+  graphdef, abstract, _ = _initialiser(config)
+  return graphdef, jax.tree.map(lambda x: x, abstract)  # a fresh State: callers may edit it
+
+
+@functools.lru_cache(maxsize=8)
+def _initialiser(config: ScorerModelConfig) -> tuple[nnx.GraphDef, nnx.State, Callable]:
+  make = lambda seed: ScorerModel(config, rngs=nnx.Rngs(jax.random.key(seed, impl="unsafe_rbg")))
+  graphdef, abstract = nnx.split(nnx.eval_shape(lambda: make(0)))
+  return graphdef, abstract, jax.jit(lambda seed: nnx.split(make(seed))[1])
 
 
 def num_params(model: nnx.Module) -> int:

@@ -17,6 +17,7 @@ Shapes by name: B scenes, V vocabulary entries, K = keep V scored per step, F fr
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
@@ -129,12 +130,14 @@ def make_scorer_train_step(
   return train_step
 
 
-def jit_train_step(
-  graphdef: nnx.GraphDef, *, optimizer: optax.GradientTransformation, config: ScorerTrainConfig
-):
-  """`make_scorer_train_step` under `jax.jit`, donating the state (pass a copy to keep one)."""
+@functools.lru_cache(maxsize=8)
+def jit_train_step(graphdef: nnx.GraphDef, *, config: ScorerTrainConfig):
+  """`make_scorer_train_step` with `scorer_optimizer(config)` under `jax.jit`, donating the state
+  (pass a copy to keep one). Kept per (graphdef, config): a resumed or repeated run in the same
+  process reuses the compiled step."""
   return jax.jit(
-    make_scorer_train_step(graphdef, optimizer=optimizer, config=config), donate_argnums=0
+    make_scorer_train_step(graphdef, optimizer=scorer_optimizer(config), config=config),
+    donate_argnums=0,
   )
 
 
@@ -273,7 +276,7 @@ def train_scorer(
   optimizer = scorer_optimizer(config)
   if state is None:
     state = TrainState.create(params, optimizer, seed=config.seed, ema=False)
-  step_fn = jit_train_step(graphdef, optimizer=optimizer, config=config)
+  step_fn = jit_train_step(graphdef, config=config)
   vocab = jnp.asarray(vocabulary, jnp.float32)
   per_epoch = len(data) // config.batch_size
   total = (

@@ -100,8 +100,7 @@ def test_future_branch_receives_no_gradient(config, trained_looking):
 
 def test_navtrain_shapes_with_eval_shape():
   config = load_config(ROOT / "configs" / "navtrain.py")
-  model = nnx.eval_shape(lambda: build.build_model(config))
-  graphdef, params = nnx.split(model)
+  graphdef, params = build.abstract_model(config)
   b = 2
   h, w = config.model.image_size
   images = jax.ShapeDtypeStruct((b, 2, 2, h, w, 3), jnp.uint8)

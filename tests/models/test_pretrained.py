@@ -596,7 +596,7 @@ def test_config_fields_reach_the_model_backbone(torch_timm, tmp_path):
   overrides = ["model.backbone='resnet34'", f"model.backbone_weights='{tmp_path / 'r34.pth'}'"]
   config = load_config("configs/navtrain.py", overrides)
   assert build.backbone_weights(config) == (str(tmp_path / "r34.pth"), "auto")
-  model = nnx.eval_shape(lambda: build.build_model(config))
+  model = nnx.merge(*build.abstract_model(config))
   report = pretrained.load_backbone_weights(model.encoder.backbone, *build.backbone_weights(config))
   assert not report.missing and report.loaded
   config.model.backbone_weights_format = "caffe"

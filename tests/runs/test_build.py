@@ -3,8 +3,10 @@
 import dataclasses
 import inspect
 
+import jax
 import jax.numpy as jnp
 import pytest
+from flax import nnx
 
 from drivefuture_jax.diffusion.sampler import DDIMStep, DDPMStep
 from drivefuture_jax.models.drivefuture import DriveFuture
@@ -72,3 +74,12 @@ def test_selection_is_medoid_in_the_sampler_and_checked():
   assert build.sampler_config(tiny_config(["sampler.selection='scorer'"])).selection == "medoid"
   with pytest.raises(ValueError, match="sampler.selection"):
     build.sampler_config(tiny_config(["sampler.selection='best'"]))
+
+
+def test_abstract_model_has_the_built_models_shapes():
+  config = tiny_config()
+  graphdef, abstract = build.abstract_model(config)
+  built_graphdef, params = nnx.split(build.build_model(config, seed=0))
+  assert graphdef == built_graphdef
+  shapes = jax.tree.map(lambda a: (a.shape, a.dtype), abstract)
+  assert shapes == jax.tree.map(lambda a: (a.shape, a.dtype), params)

@@ -1,16 +1,13 @@
-"""Finding a run's checkpoint, its model's shapes without initialising it, and the warm-start
-report file (restoring and warm-starting trained runs: test_explore.py, test_training.py)."""
+"""Finding a run's checkpoint and the warm-start report file (restoring and warm-starting
+trained runs: test_explore.py, test_training.py)."""
 
 import json
 
-import jax
 import pytest
-from flax import nnx
 
-from drivefuture_jax.runs import build, restore
+from drivefuture_jax.runs import restore
 from drivefuture_jax.training.checkpointing import CheckpointError
 from drivefuture_jax.training.warm_start import WarmStartReport
-from tests.conftest import tiny_config
 
 
 def test_resolve_checkpoint_from_a_workdir_or_a_step_folder(tmp_path):
@@ -32,15 +29,6 @@ def test_has_checkpoint_needs_a_numbered_step(tmp_path):
   assert not restore.has_checkpoint(tmp_path)
   (tmp_path / "checkpoints" / "3").mkdir()
   assert restore.has_checkpoint(tmp_path)
-
-
-def test_abstract_model_has_the_built_models_shapes():
-  config = tiny_config()
-  graphdef, abstract = restore.abstract_model(config)
-  built_graphdef, params = nnx.split(build.build_model(config, seed=0))
-  assert graphdef == built_graphdef
-  shapes = jax.tree.map(lambda a: (a.shape, a.dtype), abstract)
-  assert shapes == jax.tree.map(lambda a: (a.shape, a.dtype), params)
 
 
 def test_warm_start_report_file_lists_every_array(tmp_path):

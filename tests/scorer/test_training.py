@@ -68,7 +68,7 @@ def test_train_step_is_pure_and_a_short_run_lowers_the_loss(scorer_data):
 
   optimizer = training.scorer_optimizer(cfg)
   # The loop's own compiled step (it donates the state: each call gets a copy).
-  step = training.jit_train_step(graphdef, optimizer=optimizer, config=cfg)
+  step = training.jit_train_step(graphdef, config=cfg)
   state = TrainState.create(params, optimizer, seed=0, ema=False)
   copy = lambda s: jax.tree.map(jnp.copy, s)
   batch = training.to_device(next(data.batches(4, seed=0, epoch=0)))

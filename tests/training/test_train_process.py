@@ -1,9 +1,10 @@
 """train.py as a user runs it: a real process killed mid-epoch with SIGTERM, resumed, and
 bit-identical to an uninterrupted run; then evaluate.py on the result writes every output.
 
-The uninterrupted run trains in this process (`runs.training.train`, what train.py calls), and
-evaluate.py's argument and refusal checks call its `main` here as well: one process of each
-command line stays, the rest reuse this process's compiled programs.
+The killed run is a train.py process; the uninterrupted run and the resumption train in this
+process (`runs.training.train`, what train.py calls), and evaluate.py's argument and refusal
+checks call its `main` here as well: one process of each command line stays, the rest reuse
+this process's compiled programs.
 """
 
 import json
@@ -69,25 +70,22 @@ def _evaluate(runs, *args, timeout=600):
 def runs(tiny_world, tmp_path_factory):
   base = tmp_path_factory.mktemp("runs")
   env = _env(tiny_world)
-  full = base / "full"
+  full, killed = base / "full", base / "killed"
   with pytest.MonkeyPatch.context() as mp:
     for key, value in tiny_world.items():
       mp.setenv(key, value)
     train(tiny_config(["train.epochs=3"]), full, progress=False)
-
-  killed = base / "killed"
-  proc = subprocess.Popen(
-    _train_cmd(killed), env=env, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT
-  )
-  deadline = time.time() + 300
-  while time.time() < deadline and len(_steps(killed)) < 3 and proc.poll() is None:
-    time.sleep(0.05)
-  proc.send_signal(signal.SIGTERM)
-  out = proc.communicate(timeout=300)[0].decode()
-  stopped_at = len(_steps(killed))
-  subprocess.run(
-    _train_cmd(killed), env=env, check=True, cwd=ROOT, capture_output=True, timeout=600
-  )
+    proc = subprocess.Popen(
+      _train_cmd(killed), env=env, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT
+    )
+    deadline = time.time() + 300
+    while time.time() < deadline and len(_steps(killed)) < 3 and proc.poll() is None:
+      time.sleep(0.05)
+    proc.send_signal(signal.SIGTERM)
+    out = proc.communicate(timeout=300)[0].decode()
+    stopped_at = len(_steps(killed))
+    # Resumed as train.py resumes an existing workdir (the function it calls).
+    train(tiny_config(["train.epochs=3"]), killed, progress=False)
   return {"full": full, "killed": killed, "stopped_at": stopped_at, "kill_output": out, "env": env}
 
 
