@@ -50,7 +50,7 @@ from drivefuture_jax.diffusion.schedules import DDPMSchedule
 from drivefuture_jax.metrics.pdm import scorer, split_caches
 from drivefuture_jax.models.trajectory_tokenizer import kinematic_rollout
 from drivefuture_jax.runs import build, restore
-from drivefuture_jax.runs.configs import config_file, load_config
+from drivefuture_jax.runs.configs import config_file, load_config, split_path_and_variant
 from drivefuture_jax.runs.restore import has_checkpoint
 from drivefuture_jax.runs.training import train
 
@@ -79,7 +79,7 @@ class ExploreSettings:
   `DRIVEFUTURE_NUM_PROPOSALS=4`. Relative paths are relative to the repository root.
 
   Attributes:
-    config: config file of a fresh or briefly trained model.
+    config: config file of a fresh or briefly trained model, optionally `file.py:variant`.
     workdir: training run whose latest checkpoint is loaded when it has one.
     world: synthetic world root (openscene/, maps/); empty: the demo's world (`runs/demo/world`,
       written by `python -m drivefuture_jax.runs.demo`) when present, else a world generated in a
@@ -133,10 +133,13 @@ class ExploreSettings:
     p = pathlib.Path(value).expanduser()
     return p if p.is_absolute() else REPO_ROOT / p
 
-  def config_path(self) -> pathlib.Path:
-    """The config file: relative to the project root, else the shipped one of that name."""
-    path = self.path(self.config)
-    return path if path.is_file() else config_file(self.config)
+  def config_spec(self) -> str:
+    """The config as `load_config` takes it: the file relative to the project root, else the
+    shipped one of that name, with its `:variant` (`configs/demo.py:tiny`) when given."""
+    file, variant = split_path_and_variant(self.config)
+    path = self.path(str(file))
+    path = path if path.is_file() else config_file(file)
+    return f"{path}:{variant}" if variant else str(path)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -272,7 +275,7 @@ def load_planner(settings: ExploreSettings) -> Planner:
   workdir = settings.path(settings.workdir)
   if has_checkpoint(workdir):
     return load_trained_model(workdir)
-  config = load_config(settings.config_path())
+  config = load_config(settings.config_spec())
   if settings.train_steps > 0:
     run_dir = pathlib.Path(tempfile.mkdtemp(prefix="drivefuture_run_"))
     train(config, run_dir, progress=False, max_steps=settings.train_steps)

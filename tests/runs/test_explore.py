@@ -20,6 +20,7 @@ from drivefuture_jax.diffusion.sampler import (
 )
 from drivefuture_jax.metrics.pdm.toy_scene import constant_velocity_poses
 from drivefuture_jax.runs import build, explore
+from drivefuture_jax.runs.configs import load_config
 from drivefuture_jax.training.checkpointing import (
   Checkpointer,
   CheckpointError,
@@ -27,7 +28,7 @@ from drivefuture_jax.training.checkpointing import (
 )
 from drivefuture_jax.training.state import TrainState
 from drivefuture_jax.viz import plots
-from tests.conftest import random_batch, tiny_config
+from tests.conftest import ROOT, random_batch, tiny_config
 from tests.figures import line, render, viz_world
 
 
@@ -197,3 +198,14 @@ def test_settings_from_environment():
     explore.ExploreSettings.from_env({"DRIVEFUTURE_NUM_STEPS": "many"})
   with pytest.raises(ValueError, match="num_scenes"):
     explore.ExploreSettings(num_scenes=0)
+
+
+def test_config_takes_a_variant_as_train_py_does(tmp_path):
+  spec = explore.ExploreSettings.from_env({"DRIVEFUTURE_CONFIG": "configs/demo.py:tiny"})
+  assert spec.config_spec().endswith("demo.py:tiny")
+  assert load_config(spec.config_spec()).to_dict() == tiny_config().to_dict()
+  own = tmp_path / "mine.py"
+  own.write_text((ROOT / "configs" / "demo.py").read_text())
+  assert explore.ExploreSettings(config=str(own)).config_spec() == str(own)
+  with pytest.raises(FileNotFoundError, match="no_such.py not found"):
+    explore.ExploreSettings(config="configs/no_such.py:tiny").config_spec()
