@@ -22,6 +22,7 @@ from drivefuture_jax.models.backbones import make_backbone
 from drivefuture_jax.models.bev_encoder import BEVEncoder, BEVSemanticHead
 from drivefuture_jax.models.dit import DiTPlanner
 from drivefuture_jax.models.latent_dynamics import LatentDynamicsPredictor
+from drivefuture_jax.models.layers import compiled_initialiser
 from drivefuture_jax.models.trajectory_tokenizer import TrajectoryTokenizer
 
 Array = jax.Array
@@ -141,15 +142,10 @@ class DriveFuture(nnx.Module):
 
 
 def build_model(*, seed: int = 0, **kwargs) -> DriveFuture:
-  """Builds `DriveFuture(**kwargs)` with its initialisers compiled as one XLA program.
-
-  Eager initialisation dispatches every random initialiser separately (seconds per new shape on
-  CPU); tracing the constructor once under `jax.jit` costs one compilation instead, and the
-  RngBitGenerator-based key (`unsafe_rbg`) compiles several times faster than threefry for the
-  hundreds of initialisers. The program takes the seed as an argument and is kept per set of
-  arguments, so building the same model again in a process (another seed, a resumed run, an
-  evaluation after training) runs it without tracing. Initial values depend on the seed (and may
-  differ across backends).
+  """Builds `DriveFuture(**kwargs)` with its initialisers compiled as one XLA program
+  (`layers.compiled_initialiser`), kept per set of arguments: building the same model again in a
+  process (another seed, a resumed run, an evaluation after training) runs it without tracing.
+  Initial values depend on the seed (and may differ across backends).
   """
   graphdef, _, init = _programs(kwargs)
   return nnx.merge(graphdef, init(jnp.asarray(seed, jnp.uint32)))
@@ -173,11 +169,5 @@ def _programs(kwargs: dict) -> tuple[nnx.GraphDef, nnx.State, Callable]:
 
 @functools.lru_cache(maxsize=16)
 def _initialiser(items: tuple) -> tuple[nnx.GraphDef, nnx.State, Callable]:
-  """(graphdef, abstract params, jitted `init(seed) -> params`) of `DriveFuture(**dict(items))`."""
-  kwargs = dict(items)
-
-  def make(seed):
-    return DriveFuture(**kwargs, rngs=nnx.Rngs(jax.random.key(seed, impl="unsafe_rbg")))
-
-  graphdef, abstract = nnx.split(nnx.eval_shape(lambda: make(0)))
-  return graphdef, abstract, jax.jit(lambda seed: nnx.split(make(seed))[1])
+  """`compiled_initialiser` of `DriveFuture(**dict(items))`."""
+  return compiled_initialiser(lambda rngs: DriveFuture(**dict(items), rngs=rngs))

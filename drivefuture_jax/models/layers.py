@@ -14,6 +14,7 @@ bfloat16 compute keeps float32 parameters, accumulation and outputs.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
@@ -175,3 +176,18 @@ def sinusoidal_embedding(t: Array, dim: int, max_period: float = 10000.0) -> Arr
   if dim % 2:
     emb = jnp.concatenate([emb, jnp.zeros_like(emb[..., :1])], axis=-1)
   return emb
+
+
+def compiled_initialiser(
+  make: Callable[[nnx.Rngs], nnx.Module],
+) -> tuple[nnx.GraphDef, nnx.State, Callable[[Array], nnx.State]]:
+  """(graphdef, abstract params, jitted `init(seed) -> params`) of the module `make(rngs)`.
+
+  Eager initialisation dispatches every random initialiser separately (seconds per new shape on
+  CPU); one jitted constructor costs one compilation, and the RngBitGenerator-based key
+  (`unsafe_rbg`) compiles several times faster than threefry for hundreds of initialisers. The
+  seed is an argument, so one program serves every seed.
+  """
+  build = lambda seed: make(nnx.Rngs(jax.random.key(seed, impl="unsafe_rbg")))
+  graphdef, abstract = nnx.split(nnx.eval_shape(lambda: build(0)))
+  return graphdef, abstract, jax.jit(lambda seed: nnx.split(build(seed))[1])

@@ -55,6 +55,7 @@ from drivefuture_jax.models.layers import (
   FeedForward,
   Linear,
   MultiHeadAttention,
+  compiled_initialiser,
   dot_product_attention,
   layer_norm,
 )
@@ -399,9 +400,7 @@ def abstract_scorer(config: ScorerModelConfig) -> tuple[nnx.GraphDef, nnx.State]
 
 @functools.lru_cache(maxsize=8)
 def _initialiser(config: ScorerModelConfig) -> tuple[nnx.GraphDef, nnx.State, Callable]:
-  make = lambda seed: ScorerModel(config, rngs=nnx.Rngs(jax.random.key(seed, impl="unsafe_rbg")))
-  graphdef, abstract = nnx.split(nnx.eval_shape(lambda: make(0)))
-  return graphdef, abstract, jax.jit(lambda seed: nnx.split(make(seed))[1])
+  return compiled_initialiser(lambda rngs: ScorerModel(config, rngs=rngs))
 
 
 def num_params(model: nnx.Module) -> int:

@@ -15,6 +15,7 @@ from drivefuture_jax.models.layers import (
   FeedForward,
   Linear,
   MultiHeadAttention,
+  compiled_initialiser,
   dot_product_attention,
   mixed_matmul,
   sinusoidal_embedding,
@@ -273,3 +274,13 @@ def test_sinusoidal_embedding_separates_timesteps():
   emb = np.asarray(jax.jit(sinusoidal_embedding, static_argnums=1)(jnp.arange(100), 32))
   dist = np.linalg.norm(emb[:, None] - emb[None], axis=-1)
   assert dist[~np.eye(100, dtype=bool)].min() > 1e-2
+
+
+def test_compiled_initialiser_serves_every_seed_with_its_shapes():
+  graphdef, abstract, init = compiled_initialiser(lambda rngs: Linear(3, 5, rngs=rngs))
+  a, b, c = init(jnp.uint32(0)), init(jnp.uint32(0)), init(jnp.uint32(1))
+  chex.assert_trees_all_equal(a, b)
+  assert not np.array_equal(np.asarray(a["kernel"][...]), np.asarray(c["kernel"][...]))
+  shapes = lambda t: jax.tree.map(lambda x: (x.shape, x.dtype), t)
+  assert shapes(abstract) == shapes(a)
+  assert isinstance(nnx.merge(graphdef, a), Linear)
