@@ -53,13 +53,29 @@ def action_to_trajectory(action: Array, mean: Sequence[float], std: Sequence[flo
   return jnp.concatenate([xy, theta], axis=-1)
 
 
+STANDSTILL_SPEED = 0.01
+"""m/s: below this speed the ego counts as standing, and its heading (+x) is the direction of
+travel the kinematic rollout brakes against."""
+
+STANDSTILL_DISTANCE = 0.01
+"""m: a stop closer than this to the start holds the heading of the direction of travel."""
+
+
 def kinematic_rollout(
   velocity: Array, acceleration: Array, *, horizon: int = 8, dt: float = 0.5
 ) -> Array:
-  """Constant-acceleration extrapolation tau^kin (paper eq. kin_extrap).
+  """Constant-acceleration extrapolation tau^kin (paper eq. kin_extrap), clamped at standstill.
 
   x_k = v_x t_k + a_x t_k^2 / 2, y_k = v_y t_k + a_y t_k^2 / 2,
   theta_k = atan2(v_y + a_y t_k, v_x + a_x t_k), t_k = k dt, k = 1..T.
+
+  The clamp (ours; the paper writes the formula above without it): where the acceleration
+  opposes the motion, a_par = a . v / |v| < 0 (v = 0: against the ego's heading, a_x < 0), the
+  formula would brake through zero speed and drive backwards, so the ego stops at
+  t* = |v| / |a_par| instead: poses at t_k >= t* are the pose at t*, their heading the direction
+  of the distance covered, atan2(y(t*), x(t*)) (the formula's own heading at t* is that of the
+  lateral velocity a_perp t* left over, sideways). Before t*, and wherever the ego accelerates
+  (a_par >= 0), the rollout is the paper's formula unchanged.
 
   Args:
     velocity: (..., 2) ego velocity (v_x, v_y) in the ego frame, m/s.
@@ -70,14 +86,39 @@ def kinematic_rollout(
   Returns:
     (..., T, 3) poses.
   """
-  t = dt * jnp.arange(1, horizon + 1, dtype=jnp.float32)
-  v = velocity[..., None, :]
-  a = acceleration[..., None, :]
-  tt = t[:, None]
-  xy = v * tt + 0.5 * a * tt**2
-  vel_k = v + a * tt
-  theta = jnp.arctan2(vel_k[..., 1], vel_k[..., 0])[..., None]
-  return jnp.concatenate([xy, theta], axis=-1)
+  velocity, acceleration = jnp.asarray(velocity), jnp.asarray(acceleration)
+  dtype = jnp.promote_types(jnp.promote_types(velocity.dtype, acceleration.dtype), jnp.float32)
+  velocity, acceleration = velocity.astype(dtype), acceleration.astype(dtype)
+  t = dt * jnp.arange(1, horizon + 1, dtype=dtype)  # (T,)
+  speed = jnp.linalg.norm(velocity, axis=-1)  # (...)
+  moving = speed > STANDSTILL_SPEED
+  forward = jnp.where(
+    moving[..., None],
+    velocity / jnp.where(moving, speed, 1.0)[..., None],
+    jnp.asarray([1.0, 0.0], dtype),
+  )
+  a_par = jnp.sum(acceleration * forward, axis=-1)
+  braking = a_par < 0
+  t_stop = jnp.where(braking, speed / jnp.where(braking, -a_par, 1.0), jnp.inf)  # (...)
+  t_stop = t_stop[..., None]  # (..., 1)
+
+  def position(time):  # time (..., T) or (..., 1) -> (..., T or 1, 2)
+    return velocity[..., None, :] * time[..., None] + 0.5 * acceleration[..., None, :] * (
+      time[..., None] ** 2
+    )
+
+  xy = position(jnp.minimum(t, t_stop))
+  vel_k = velocity[..., None, :] + acceleration[..., None, :] * t[:, None]
+  heading = jnp.arctan2(vel_k[..., 1], vel_k[..., 0])
+  stop_xy = position(jnp.where(braking[..., None], t_stop, 0.0))[..., 0, :]  # (..., 2)
+  far = jnp.linalg.norm(stop_xy, axis=-1) > STANDSTILL_DISTANCE
+  held = jnp.where(
+    far,
+    jnp.arctan2(stop_xy[..., 1], stop_xy[..., 0]),
+    jnp.arctan2(forward[..., 1], forward[..., 0]),
+  )
+  theta = jnp.where(t < t_stop, heading, held[..., None])
+  return jnp.concatenate([xy, theta[..., None]], axis=-1)
 
 
 class TrajectoryTokenizer(nnx.Module):
