@@ -75,6 +75,9 @@ def _tiny(c: ml_collections.ConfigDict) -> None:
   m.bev_size = (8, 16)
   m.wm_queries = 4
   c.data.bev_pixel_size = 4.0
+  c.data.raster_size = (48, 32)  # bev_raster: 1 m cells, the same 48 m x 32 m
+  c.data.raster_pixel_size = 1.0
+  c.model.raster_anchor_grid = (12, 8)
   c.data.cache_workers = 0
   c.sampler.num_proposals = 6
   c.sampler.num_steps = 10

@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from drivefuture_jax.data.features import RASTER_CHANNELS
 from drivefuture_jax.runs.configs import load_config
 from drivefuture_jax.training.loss import Batch
 
@@ -46,10 +47,15 @@ def random_batch(config, batch_size: int, seed: int = 0) -> Batch:
     [speed * steps, rng.normal(0, 0.3, (batch_size, m.horizon)), np.zeros((batch_size, m.horizon))],
     -1,
   )
+  if m.perception == "bev_raster":  # (B, 1, 1, Hr, Wr, C) {0, 1} rasters
+    raster = (*config.data.raster_size, len(RASTER_CHANNELS))
+    images = rng.integers(0, 2, (batch_size, 1, 1, *raster))
+    future = rng.integers(0, 2, (batch_size, 1, *raster))
+  else:
+    images = rng.integers(0, 256, (batch_size, m.num_frames, m.num_views, h, w, 3))
+    future = rng.integers(0, 256, (batch_size, m.num_views, h, w, 3))
   return Batch(
-    images=jnp.asarray(
-      rng.integers(0, 256, (batch_size, m.num_frames, m.num_views, h, w, 3)), jnp.uint8
-    ),
+    images=jnp.asarray(images, jnp.uint8),
     status=jnp.asarray(rng.normal(size=(batch_size, 8)), jnp.float32),
     ego_motion=jnp.asarray(
       np.concatenate([speed, np.zeros_like(speed), rng.normal(0, 0.5, (batch_size, 2))], -1),
@@ -57,7 +63,7 @@ def random_batch(config, batch_size: int, seed: int = 0) -> Batch:
     ),
     trajectory=jnp.asarray(traj, jnp.float32),
     bev_labels=jnp.asarray(rng.integers(0, m.bev_classes, (batch_size, *m.bev_size)), jnp.int32),
-    future_images=jnp.asarray(rng.integers(0, 256, (batch_size, m.num_views, h, w, 3)), jnp.uint8),
+    future_images=jnp.asarray(future, jnp.uint8),
     has_future=jnp.asarray(rng.random(batch_size) < 0.7),
   )
 

@@ -12,7 +12,10 @@ Layout of a cache folder (one per feature-settings hash; several splits may shar
 An entry holds the six panoramas (current and previous frame x front and rear, then the future
 frame's two) JPEG-encoded back to back in `jpeg_data` (uint8) with `jpeg_offsets` (7,) int64
 bounds (a missing future frame has empty slots), `bev_labels` as uint8 and the other features as
-their own arrays (see `features.FEATURE_KEYS`). Entries are written to a temporary file and
+their own arrays (see `features.FEATURE_KEYS`). A cache of `perception="bev_raster"` holds no
+images: `raster` and `future_raster` are the rasters' {0, 1} channels packed into bits
+(`np.packbits` over the channel axis, `raster_channels` the channel count), exact and about 1/8
+of the raster's bytes. Entries are written to a temporary file and
 renamed into place, so an interrupted build never leaves a half entry; a new build of the same
 settings skips the tokens whose entry exists. `settings.json` is written before the first entry,
 and a cache whose settings differ is refused. Tokens whose camera images are missing are skipped
@@ -91,18 +94,22 @@ def encode_entry(features: Mapping[str, Any], settings: FeatureSettings) -> dict
     Arrays for `np.savez`.
   """
   images = np.asarray(features["images"])
-  panoramas = [images[f, v] for f in range(images.shape[0]) for v in range(images.shape[1])]
-  blobs = [_encode_jpeg(p, settings.jpeg_quality) for p in panoramas]
   future = np.asarray(features["future_images"])
-  has_future = bool(features["has_future"])
-  blobs += [_encode_jpeg(p, settings.jpeg_quality) if has_future else b"" for p in future]
-  offsets = np.cumsum([0] + [len(b) for b in blobs]).astype(np.int64)
   entry = {
     "token": np.asarray(str(features["token"])),
-    "jpeg_data": np.frombuffer(b"".join(blobs), dtype=np.uint8),
-    "jpeg_offsets": offsets,
     "bev_labels": np.asarray(features["bev_labels"], dtype=np.uint8),
   }
+  if settings.perception == "bev_raster":
+    entry["raster"] = np.packbits(images, axis=-1)
+    entry["future_raster"] = np.packbits(future, axis=-1)
+    entry["raster_channels"] = np.asarray(images.shape[-1], np.int64)
+  else:
+    panoramas = [images[f, v] for f in range(images.shape[0]) for v in range(images.shape[1])]
+    blobs = [_encode_jpeg(p, settings.jpeg_quality) for p in panoramas]
+    has_future = bool(features["has_future"])
+    blobs += [_encode_jpeg(p, settings.jpeg_quality) if has_future else b"" for p in future]
+    entry["jpeg_data"] = np.frombuffer(b"".join(blobs), dtype=np.uint8)
+    entry["jpeg_offsets"] = np.cumsum([0] + [len(b) for b in blobs]).astype(np.int64)
   for key in ARRAY_KEYS:
     entry[key] = np.asarray(features[key])
   return entry
@@ -129,8 +136,19 @@ def decode_entry(entry: Mapping[str, np.ndarray], image_size: tuple[int, int]) -
   Returns:
     Dict: `token` str; `images` (2, 2, H, W, 3) uint8; `future_images` (2, H, W, 3) uint8
     (zeros without a future frame); `bev_labels` (Hb, Wb) int32; the other `ARRAY_KEYS` as
-    stored.
+    stored. A raster entry gives `images` (1, 1, Hr, Wr, C) and `future_images` (1, Hr, Wr, C).
   """
+  if "raster" in entry:
+    c = int(entry["raster_channels"])
+    out = {
+      "token": str(entry["token"]),
+      "images": np.unpackbits(entry["raster"], axis=-1, count=c),
+      "future_images": np.unpackbits(entry["future_raster"], axis=-1, count=c),
+      "bev_labels": entry["bev_labels"].astype(np.int32),
+    }
+    for key in ARRAY_KEYS:
+      out[key] = entry[key]
+    return out
   data, offsets = entry["jpeg_data"], entry["jpeg_offsets"]
   panoramas = [
     _decode_jpeg(data[offsets[k] : offsets[k + 1]]) if offsets[k + 1] > offsets[k] else None

@@ -24,7 +24,15 @@ Targets:
 * `agent_states` (A, 5) float32 (x, y, heading, length, width) of the A nearest vehicles within
   `agent_range` metres (|x|, |y|), `agent_labels` (A,) bool marking the filled rows.
 
-Shapes by name: F frames, V views, H x W panorama, Hb x Wb BEV grid, T poses, A agents.
+With `perception="bev_raster"` (privileged perception, for analysis: not the paper's model) the
+model sees ground-truth rasters instead of cameras, and `images` / `future_images` hold them as a
+one-view, one-frame "image" of C channels: `images` (1, 1, Hr, Wr, C) and `future_images`
+(1, Hr, Wr, C) uint8 in {0, 1} (`bev_raster`; channels `RASTER_CHANNELS`: the map, the boxes of
+the frame and of the frame 0.5 s before it drawn in the frame's own ego coordinates, and the
+traffic-light state of the controlled lane connectors). No camera file is read for it.
+
+Shapes by name: F frames, V views, H x W panorama, Hb x Wb BEV grid, Hr x Wr raster, C raster
+channels, T poses, A agents.
 """
 
 from __future__ import annotations
@@ -46,7 +54,7 @@ from drivefuture_jax import paper
 from drivefuture_jax.data.errors import SensorFileError
 from drivefuture_jax.data.logs import Annotations
 from drivefuture_jax.data.scenes import Scene
-from drivefuture_jax.geometry import box_corners, global_to_local_points
+from drivefuture_jax.geometry import box_corners, global_to_local_points, local_to_global_points
 
 FEATURE_VERSION = 1
 """Bumped whenever the way features are computed changes; part of the settings hash."""
@@ -71,6 +79,26 @@ CENTERLINE_WIDTH_PX = 2
 ROAD_LAYERS = ("lanes_polygons", "intersections")
 WALKWAY_LAYERS = ("walkways",)
 CENTERLINE_LAYERS = ("lanes_polygons", "lane_connectors")
+
+PERCEPTIONS = ("camera", "bev_raster")
+"""What the encoder sees: the cameras (the paper's model) or ground-truth BEV rasters."""
+
+RASTER_CHANNELS = (
+  "road",
+  "walkway",
+  "centerline",
+  "static_object",
+  "vehicle",
+  "pedestrian",
+  "vehicle_before",
+  "pedestrian_before",
+  "red_light",
+  "green_light",
+)
+"""Channels of a BEV raster: map layers as the BEV labels draw them (each its own channel, so
+nothing is painted over), the vehicle and pedestrian boxes of the frame and of the frame
+`history_offset` frames before it (motion and heading; in the frame's own ego coordinates),
+and the lane connectors whose light is red or not red (`green_light`)."""
 
 FEATURE_KEYS = (
   "images",
@@ -122,6 +150,10 @@ class FeatureSettings:
       download "without history"), repeat the current frame instead of skipping the token.
     fast_jpeg_decode: decode camera JPEGs at a reduced scale (1/2, 1/4, 1/8, in the DCT
       domain) when the panorama is shrunk at least that much anyway.
+    perception: "camera" (panoramas, the paper's) or "bev_raster" (ground-truth rasters).
+    raster_size: (Hr, Wr) cells of a BEV raster (rows along x, columns along y).
+    raster_pixel_size: metres per raster cell.
+    raster_x_min: x (metres, ego frame) of the raster's first row; negative sees behind.
   """
 
   image_size: tuple[int, int] = paper.IMAGE_SIZE
@@ -140,8 +172,18 @@ class FeatureSettings:
   jpeg_quality: int = 90
   allow_missing_history: bool = False
   fast_jpeg_decode: bool = True
+  perception: str = "camera"
+  raster_size: tuple[int, int] = (96, 64)
+  raster_pixel_size: float = 0.5
+  raster_x_min: float = -8.0
 
   def __post_init__(self):
+    if self.perception not in PERCEPTIONS:
+      raise ValueError(
+        f"FeatureSettings.perception must be one of {PERCEPTIONS}, got {self.perception!r}"
+      )
+    object.__setattr__(self, "raster_size", _pair(self.raster_size, "raster_size"))
+    object.__setattr__(self, "raster_x_min", float(self.raster_x_min))
     object.__setattr__(self, "image_size", _pair(self.image_size, "image_size"))
     object.__setattr__(self, "bev_size", _pair(self.bev_size, "bev_size"))
     for name in ("front_cameras", "rear_cameras"):
@@ -159,7 +201,7 @@ class FeatureSettings:
       if isinstance(value, bool) or int(value) != value or value < 1:
         raise ValueError(f"FeatureSettings.{name} must be a positive integer, got {value!r}")
       object.__setattr__(self, name, int(value))
-    for name in ("bev_pixel_size", "map_radius", "agent_range"):
+    for name in ("bev_pixel_size", "map_radius", "agent_range", "raster_pixel_size"):
       value = float(getattr(self, name))
       if not value > 0:
         raise ValueError(f"FeatureSettings.{name} must be positive, got {value}")
@@ -169,9 +211,15 @@ class FeatureSettings:
     object.__setattr__(self, "jpeg_quality", int(self.jpeg_quality))
 
   def to_dict(self) -> dict[str, Any]:
-    """JSON-ready settings (tuples as lists) with the feature version."""
+    """JSON-ready settings (tuples as lists) with the feature version.
+
+    The raster fields are left out of a camera cache's settings (they decide nothing there), so
+    camera caches keep the names they had before rasters existed.
+    """
     out = {"feature_version": FEATURE_VERSION}
     for key, value in dataclasses.asdict(self).items():
+      if self.perception == "camera" and key in _RASTER_FIELDS:
+        continue
       out[key] = list(value) if isinstance(value, tuple) else value
     return out
 
@@ -187,6 +235,9 @@ class FeatureSettings:
     """sha256 (hex) of `to_dict`: equal hashes, equal features."""
     text = json.dumps(self.to_dict(), sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()
+
+
+_RASTER_FIELDS = ("perception", "raster_size", "raster_pixel_size", "raster_x_min")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -387,18 +438,21 @@ class BevCanvas:
   Args:
     bev_size: (Hb, Wb) cells, rows along x (ahead), columns along y.
     pixel_size: metres per cell.
+    x_min: x (metres) of row 0's near edge: 0 for the BEV labels, negative to see behind.
   """
 
-  def __init__(self, bev_size: tuple[int, int], pixel_size: float):
+  def __init__(self, bev_size: tuple[int, int], pixel_size: float, x_min: float = 0.0):
     self.bev_size = bev_size
     self.pixel_size = pixel_size
+    self.x_min = x_min
     # PIL's image x axis is our row (ego x), its y axis our column (ego y + Wb/2).
     self._image = Image.new("L", (bev_size[0], bev_size[1]), BEV_BACKGROUND)
     self._draw = ImageDraw.Draw(self._image)
 
   def pixels(self, xy: np.ndarray) -> list[tuple[int, int]]:
     """(N, 2) ego-frame metres -> the cells holding them, as PIL (x, y) vertices."""
-    cells = np.floor(np.asarray(xy, np.float64) / self.pixel_size)
+    cells = np.asarray(xy, np.float64) - np.asarray([self.x_min, 0.0])
+    cells = np.floor(cells / self.pixel_size)
     cells[:, 1] += self.bev_size[1] / 2
     cells = np.clip(cells, -1e6, 1e6).astype(np.int64)
     return [(int(a), int(b)) for a, b in cells]
@@ -448,6 +502,43 @@ def _boxes_of(annotations: Annotations | None, names: Sequence[str]) -> np.ndarr
   return annotations.boxes[np.isin(annotations.names, names)]
 
 
+def _map_shapes(nuplan_map: Any, ego_pose: np.ndarray, radius: float):
+  """The map objects the BEV labels draw, in the ego frame, in drawing order.
+
+  Yields (label, polygon or polyline (N, 2) metres, is_line): road (lane and intersection
+  polygons, exteriors), walkways, then centerlines (the baseline paths of lanes and lane
+  connectors).
+  """
+  point = (float(ego_pose[0]), float(ego_pose[1]))
+  for layer_names, label in ((ROAD_LAYERS, BEV_ROAD), (WALKWAY_LAYERS, BEV_WALKWAY)):
+    for layer in layer_names:
+      for geometry in _map_layer_geometries(nuplan_map, layer, point, radius):
+        for ring in _exteriors(geometry):
+          yield label, global_to_local_points(ring, ego_pose), False
+  baselines = nuplan_map.layer("baseline_paths")
+  rows = _baseline_rows(nuplan_map)
+  for layer in CENTERLINE_LAYERS:
+    for object_id in nuplan_map.ids_within(layer, point, radius):
+      row = rows.get(str(object_id))
+      if row is not None:
+        line = shapely.get_coordinates(baselines.geometries[row])[:, :2]
+        yield BEV_CENTERLINE, global_to_local_points(line, ego_pose), True
+
+
+def _box_polygons(annotations: Annotations | None, names: Sequence[str]) -> np.ndarray:
+  """(N, 4, 2) ego-frame corners of the boxes of the classes `names`."""
+  b = _boxes_of(annotations, names)  # (N, 7) x, y, z, length, width, height, yaw
+  return box_corners(b[:, 0], b[:, 1], b[:, 6], b[:, 3], b[:, 4])
+
+
+OBJECT_CLASSES = (
+  (STATIC_OBJECT_NAMES, BEV_STATIC_OBJECT),
+  (VEHICLE_NAMES, BEV_VEHICLE),
+  (PEDESTRIAN_NAMES, BEV_PEDESTRIAN),
+)
+"""Box classes of the BEV labels, in drawing order."""
+
+
 def bev_semantic_map(
   nuplan_map: Any,
   ego_pose: np.ndarray,
@@ -471,29 +562,81 @@ def bev_semantic_map(
     (Hb, Wb) uint8 class per cell.
   """
   canvas = BevCanvas(settings.bev_size, settings.bev_pixel_size)
-  point, radius = (float(ego_pose[0]), float(ego_pose[1])), settings.map_radius
-  for layer_names, label in ((ROAD_LAYERS, BEV_ROAD), (WALKWAY_LAYERS, BEV_WALKWAY)):
-    for layer in layer_names:
-      for geometry in _map_layer_geometries(nuplan_map, layer, point, radius):
-        for ring in _exteriors(geometry):
-          canvas.fill(global_to_local_points(ring, ego_pose), label)
-  baselines = nuplan_map.layer("baseline_paths")
-  rows = _baseline_rows(nuplan_map)
-  for layer in CENTERLINE_LAYERS:
-    for object_id in nuplan_map.ids_within(layer, point, radius):
-      row = rows.get(str(object_id))
-      if row is not None:
-        line = shapely.get_coordinates(baselines.geometries[row])[:, :2]
-        canvas.line(global_to_local_points(line, ego_pose), BEV_CENTERLINE, CENTERLINE_WIDTH_PX)
-  for names, label in (
-    (STATIC_OBJECT_NAMES, BEV_STATIC_OBJECT),
-    (VEHICLE_NAMES, BEV_VEHICLE),
-    (PEDESTRIAN_NAMES, BEV_PEDESTRIAN),
-  ):
-    b = _boxes_of(annotations, names)  # (N, 7) x, y, z, length, width, height, yaw
-    for corners in box_corners(b[:, 0], b[:, 1], b[:, 6], b[:, 3], b[:, 4]):
+  for label, xy, is_line in _map_shapes(nuplan_map, ego_pose, settings.map_radius):
+    if is_line:
+      canvas.line(xy, label, CENTERLINE_WIDTH_PX)
+    else:
+      canvas.fill(xy, label)
+  for names, label in OBJECT_CLASSES:
+    for corners in _box_polygons(annotations, names):
       canvas.fill(corners, label)
   return canvas.labels()
+
+
+def _raster_radius(settings: FeatureSettings) -> float:
+  """Radius of the map query that covers every raster cell."""
+  hr, wr = settings.raster_size
+  p = settings.raster_pixel_size
+  far_x = max(abs(settings.raster_x_min), abs(settings.raster_x_min + hr * p))
+  return math.hypot(far_x, wr * p / 2) + p
+
+
+def bev_raster(
+  scene: Scene, nuplan_map: Any, frame_index: int, settings: FeatureSettings
+) -> np.ndarray:
+  """Ground-truth BEV raster of one frame (privileged perception, `perception="bev_raster"`).
+
+  Everything is drawn in frame `frame_index`'s ego frame on a grid of `raster_size` cells of
+  `raster_pixel_size` metres whose first row lies at x = `raster_x_min` (columns centred on
+  y = 0, left positive), one channel per `RASTER_CHANNELS` entry: the map as the BEV labels draw
+  it; the vehicle and pedestrian boxes of the frame; those of the frame `history_offset` frames
+  before it (the frame itself where the scene starts later), moved into this frame's
+  coordinates through the global poses; and the lane-connector polygons whose light is red, or
+  controlled and not red.
+
+  Args:
+    scene: the scene.
+    frame_index: index into `scene.frames`.
+    nuplan_map: its map.
+    settings: the raster geometry and `history_offset`.
+
+  Returns:
+    (Hr, Wr, C) uint8 in {0, 1}.
+  """
+  frame = scene.frames[frame_index]
+  pose = frame.ego_pose
+  size, p, x0 = settings.raster_size, settings.raster_pixel_size, settings.raster_x_min
+  canvases = {name: BevCanvas(size, p, x0) for name in RASTER_CHANNELS}
+  by_label = {BEV_ROAD: "road", BEV_WALKWAY: "walkway", BEV_CENTERLINE: "centerline"}
+  for label, xy, is_line in _map_shapes(nuplan_map, pose, _raster_radius(settings)):
+    canvas = canvases[by_label[label]]
+    if is_line:
+      canvas.line(xy, 1, CENTERLINE_WIDTH_PX)
+    else:
+      canvas.fill(xy, 1)
+  before = scene.frames[max(frame_index - settings.history_offset, 0)]
+  for names, channel in (
+    (STATIC_OBJECT_NAMES, "static_object"),
+    (VEHICLE_NAMES, "vehicle"),
+    (PEDESTRIAN_NAMES, "pedestrian"),
+  ):
+    for corners in _box_polygons(frame.annotations, names):
+      canvases[channel].fill(corners, 1)
+  for names, channel in (
+    (VEHICLE_NAMES, "vehicle_before"),
+    (PEDESTRIAN_NAMES, "pedestrian_before"),
+  ):
+    for corners in _box_polygons(before.annotations, names):
+      moved = global_to_local_points(local_to_global_points(corners, before.ego_pose), pose)
+      canvases[channel].fill(moved, 1)
+  lights = frame.traffic_lights
+  polygons = nuplan_map.lane_connector_polygons(lights.lane_connector_ids.tolist())
+  red = set(lights.red_ids())
+  for connector_id, polygon in polygons.items():
+    channel = "red_light" if connector_id in red else "green_light"
+    for ring in _exteriors(polygon):
+      canvases[channel].fill(global_to_local_points(ring, pose), 1)
+  return np.stack([canvases[name].labels() for name in RASTER_CHANNELS], axis=-1)
 
 
 def agent_targets(
@@ -529,7 +672,7 @@ def compute_features(scene: Scene, nuplan_map: Any, settings: FeatureSettings) -
   """Inputs and targets of one scene.
 
   Args:
-    scene: the scene (loaded with sensors).
+    scene: the scene (loaded with sensors for `perception="camera"`).
     nuplan_map: its `NuplanMap` (`maps.get_map(scene.metadata.map_name)`).
     settings: the feature settings.
 
@@ -549,29 +692,21 @@ def compute_features(scene: Scene, nuplan_map: Any, settings: FeatureSettings) -
       f"input frame needs at least {settings.history_offset + 1}: load the split with more "
       "num_history_frames"
     )
-  now = frame_panoramas(scene, current, settings)
-  try:
-    before = frame_panoramas(scene, previous, settings)
-  except SensorFileError:
-    if not settings.allow_missing_history:
-      raise
-    before = now
-  h, w = settings.image_size
   future_index = current + settings.future_frame_offset
-  future = np.zeros((2, h, w, 3), np.uint8)
-  has_future = False
-  if future_index < len(scene.frames):
-    try:
-      future = frame_panoramas(scene, future_index, settings)
-      has_future = True
-    except SensorFileError:
-      pass
+  if settings.perception == "bev_raster":
+    images = bev_raster(scene, nuplan_map, current, settings)[None, None]
+    has_future = future_index < len(scene.frames)
+    future = np.zeros((1, *settings.raster_size, len(RASTER_CHANNELS)), np.uint8)
+    if has_future:
+      future = bev_raster(scene, nuplan_map, future_index, settings)[None]
+  else:
+    images, future, has_future = _camera_inputs(scene, current, previous, future_index, settings)
   trajectory, has_trajectory = trajectory_target(scene, settings.num_poses)
   frame = scene.current_frame
   agent_states, agent_labels = agent_targets(frame.annotations, settings)
   return {
     "token": scene.token,
-    "images": np.stack([now, before]),
+    "images": images,
     "status": status_feature(scene),
     "ego_motion": ego_motion(scene),
     "trajectory": trajectory,
@@ -582,3 +717,26 @@ def compute_features(scene: Scene, nuplan_map: Any, settings: FeatureSettings) -
     "agent_states": agent_states,
     "agent_labels": agent_labels,
   }
+
+
+def _camera_inputs(
+  scene: Scene, current: int, previous: int, future_index: int, settings: FeatureSettings
+) -> tuple[np.ndarray, np.ndarray, bool]:
+  """(images (2, V, H, W, 3), future_images (V, H, W, 3), has_future) from the cameras."""
+  now = frame_panoramas(scene, current, settings)
+  try:
+    before = frame_panoramas(scene, previous, settings)
+  except SensorFileError:
+    if not settings.allow_missing_history:
+      raise
+    before = now
+  h, w = settings.image_size
+  future = np.zeros((2, h, w, 3), np.uint8)
+  has_future = False
+  if future_index < len(scene.frames):
+    try:
+      future = frame_panoramas(scene, future_index, settings)
+      has_future = True
+    except SensorFileError:
+      pass
+  return np.stack([now, before]), future, has_future

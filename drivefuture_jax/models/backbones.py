@@ -595,6 +595,58 @@ class TinyCNN(nnx.Module):
     return x.astype(jnp.float32)
 
 
+class RasterStem(nnx.Module):
+  """A small conv stem for ground-truth BEV rasters (`perception="bev_raster"`, for analysis).
+
+  Four 3x3 conv-norm-ReLU layers, strides 1, 2, 2, 1, channels width, 2 width, 4 width,
+  4 width: output stride 4, so a 0.5 m raster gives 2 m features (a pedestrian still covers a
+  cell). The input channels are {0, 1} masks, used as they are (no image normalisation).
+  """
+
+  def __init__(
+    self,
+    *,
+    in_channels: int,
+    rngs: nnx.Rngs,
+    width: int = 32,
+    norm: str = "frozen_bn",
+    dtype=jnp.float32,
+  ):
+    """Builds the stem.
+
+    Args:
+      in_channels: raster channels C.
+      rngs: parameter initialisation keys.
+      width: channels of the first layer.
+      norm: "frozen_bn" or "group_norm".
+      dtype: compute dtype.
+    """
+    if in_channels < 1 or width < 1:
+      raise ValueError(f"in_channels and width must be positive; got {in_channels}, {width}")
+    chans = [width, 2 * width, 4 * width, 4 * width]
+    strides = [1, 2, 2, 1]
+    ins = [in_channels] + chans[:-1]
+    self.layers = nnx.List(
+      [
+        ConvNormAct(c_in, c_out, 3, stride=st, norm=norm, dtype=dtype, rngs=rngs)
+        for c_in, c_out, st in zip(ins, chans, strides, strict=True)
+      ]
+    )
+    self.in_channels = in_channels
+    self.out_channels = 4 * width
+    self.stride = 4
+    self.dtype = dtype
+
+  def __call__(self, rasters: Array) -> Array:
+    """rasters: (N, Hr, Wr, C) {0, 1} -> features (N, ceil(Hr/4), ceil(Wr/4), 4 width) float32."""
+    if rasters.ndim != 4 or rasters.shape[-1] != self.in_channels:
+      raise ValueError(f"rasters must be (N, H, W, {self.in_channels}); got shape {rasters.shape}")
+    x = rasters.astype(self.dtype)
+    for layer in self.layers:
+      x = layer(x)
+    return x.astype(jnp.float32)
+
+
 # ----------------------------------------------------------------------------- factory
 
 

@@ -1,5 +1,8 @@
 """BEV encoder phi_enc and BEV semantic head (paper Sec. 3.1 and App. C.1).
 
+With privileged perception (`perception="bev_raster"`, not the paper's model) the backbone is a
+conv stem over the ground-truth raster, one frame and one view; everything else is the same.
+
 Both temporal frames and both panoramas go through one shared backbone; each view's features are
 pooled onto the anchor grid (16 x 64 at paper size), projected to width D and tagged with anchor
 position, view and frame embeddings (design choice 5: the frame embedding tells t from t - 0.5 s).
@@ -75,14 +78,17 @@ class BEVEncoder(nnx.Module):
     self.status_fc2 = Linear(d_model, d_model, rngs=rngs, dtype=dtype)
 
   def image_tokens(self, images: Array) -> Array:
-    """images: (B, F, V, H, W, 3) uint8 -> image tokens (B, F * V * A, D), A anchors per view."""
-    b, f, v, h, w, _ = images.shape
+    """images: (B, F, V, H, W, Ci) uint8 -> image tokens (B, F * V * A, D), A anchors per view.
+
+    Ci is 3 for camera panoramas, the raster channels for ground-truth BEV rasters.
+    """
+    b, f, v, h, w, ci = images.shape
     if f > self.num_frames or v != self.num_views:
       raise ValueError(
         f"images have {f} frames and {v} views; the encoder takes at most {self.num_frames} "
         f"frames and exactly {self.num_views} views"
       )
-    feats = self.backbone(images.reshape(b * f * v, h, w, 3))
+    feats = self.backbone(images.reshape(b * f * v, h, w, ci))
     feats = pool_to_grid(feats, self.anchor_grid)
     tokens = self.feature_proj(feats.reshape(b, f, v, -1, feats.shape[-1]))
     tokens = (
@@ -94,7 +100,7 @@ class BEVEncoder(nnx.Module):
     return tokens.reshape(b, f * v * tokens.shape[3], -1)
 
   def bev_tokens(self, images: Array) -> Array:
-    """images: (B, F, V, H, W, 3) -> BEV tokens (B, Nq, D). F = 1 encodes a single frame."""
+    """images: (B, F, V, H, W, Ci) -> BEV tokens (B, Nq, D). F = 1 encodes a single frame."""
     ctx = self.image_tokens(images)
     q = jnp.broadcast_to(self.bev_queries[...], (ctx.shape[0], *self.bev_queries.shape))
     for layer in self.layers:

@@ -18,7 +18,7 @@ from flax import nnx
 
 from drivefuture_jax import paper
 from drivefuture_jax.models.adapter import FutureAlignmentAdapter
-from drivefuture_jax.models.backbones import make_backbone
+from drivefuture_jax.models.backbones import RasterStem, make_backbone
 from drivefuture_jax.models.bev_encoder import BEVEncoder, BEVSemanticHead
 from drivefuture_jax.models.dit import DiTPlanner
 from drivefuture_jax.models.latent_dynamics import LatentDynamicsPredictor
@@ -28,12 +28,24 @@ from drivefuture_jax.models.trajectory_tokenizer import TrajectoryTokenizer
 Array = jax.Array
 
 
+PERCEPTIONS = ("camera", "bev_raster")
+
+
 class DriveFuture(nnx.Module):
-  """Future-aware latent world model planner (paper Fig. 2)."""
+  """Future-aware latent world model planner (paper Fig. 2).
+
+  `perception="camera"` is the paper's model. `"bev_raster"` (privileged perception, for
+  analysis: planning separated from perception, as rasterised-input planners do) replaces the
+  image backbone by a conv stem over ground-truth BEV rasters of `raster_channels` channels
+  (one frame and one view; the history is in the raster's channels); everything after the BEV
+  tokens is unchanged.
+  """
 
   def __init__(
     self,
     *,
+    perception: str = "camera",
+    raster_channels: int | None = None,
     backbone: str = paper.BACKBONE,
     backbone_width: int = 32,
     backbone_norm: str = "frozen_bn",
@@ -67,7 +79,28 @@ class DriveFuture(nnx.Module):
     self.use_wm = use_wm
     self.use_wm_to_dit = use_wm and use_wm_to_dit
     self.use_interact = use_wm and use_interact
-    net = make_backbone(backbone, rngs=rngs, width=backbone_width, norm=backbone_norm, dtype=dtype)
+    self.perception = perception
+    if perception == "camera":
+      net = make_backbone(
+        backbone, rngs=rngs, width=backbone_width, norm=backbone_norm, dtype=dtype
+      )
+    elif perception == "bev_raster":
+      if not raster_channels:
+        raise ValueError("perception='bev_raster' needs raster_channels (the raster's channels)")
+      if num_frames != 1 or num_views != 1:
+        raise ValueError(
+          f"perception='bev_raster' encodes one frame of one view (the history is in the "
+          f"raster's channels); got num_frames={num_frames}, num_views={num_views}"
+        )
+      net = RasterStem(
+        in_channels=raster_channels,
+        width=backbone_width,
+        norm=backbone_norm,
+        dtype=dtype,
+        rngs=rngs,
+      )
+    else:
+      raise ValueError(f"perception must be one of {PERCEPTIONS}, got {perception!r}")
     self.encoder = BEVEncoder(
       net,
       d_model=d_model,
@@ -124,7 +157,8 @@ class DriveFuture(nnx.Module):
     """Current scene latent and BEV semantic logits.
 
     Args:
-      images: (B, F, V, H, W, 3) uint8, frames ordered (t, t - 0.5 s).
+      images: (B, F, V, H, W, 3) uint8, frames ordered (t, t - 0.5 s); for `bev_raster`
+        (B, 1, 1, Hr, Wr, C) rasters.
       status: (B, 8) driving command one-hot, velocity, acceleration.
 
     Returns:
@@ -134,7 +168,8 @@ class DriveFuture(nnx.Module):
     return z_t, self.bev_head(bev)
 
   def encode_future(self, future_images: Array) -> Array:
-    """Future BEV tokens Z_{t+T} from the future frame's panoramas (B, V, H, W, 3) -> (B, Nq, D).
+    """Future BEV tokens Z_{t+T} from the future frame's panoramas (B, V, H, W, 3) (or raster
+    (B, 1, Hr, Wr, C)) -> (B, Nq, D).
 
     Not stop-gradient here: the loss applies `jax.lax.stop_gradient` to the result.
     """

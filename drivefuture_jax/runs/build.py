@@ -21,7 +21,7 @@ from typing import Any
 import jax.numpy as jnp
 import ml_collections
 
-from drivefuture_jax.data.features import FeatureSettings
+from drivefuture_jax.data.features import PERCEPTIONS, RASTER_CHANNELS, FeatureSettings
 from drivefuture_jax.diffusion.guidance import PFGSchedule
 from drivefuture_jax.diffusion.sampler import SamplerConfig, stepper_from_name
 from drivefuture_jax.diffusion.schedules import DDPMSchedule
@@ -43,13 +43,28 @@ def model_kwargs(config: ml_collections.ConfigDict) -> dict[str, Any]:
   m = config.model
   if m.dtype not in DTYPES:
     raise ValueError(f"model.dtype must be one of {sorted(DTYPES)}, got {m.dtype!r}")
+  perception = perception_of(config)
+  if perception == "bev_raster":
+    # One frame of one view: the raster carries the history in its channels.
+    sensor = dict(
+      raster_channels=len(RASTER_CHANNELS),
+      num_frames=1,
+      num_views=1,
+      anchor_grid=tuple(m.raster_anchor_grid),
+    )
+  else:
+    sensor = dict(
+      raster_channels=None,
+      num_frames=int(m.num_frames),
+      num_views=int(m.num_views),
+      anchor_grid=tuple(m.anchor_grid),
+    )
   return dict(
+    perception=perception,
+    **sensor,
     backbone=m.backbone,
     backbone_width=int(m.backbone_width),
     backbone_norm=m.backbone_norm,
-    num_frames=int(m.num_frames),
-    num_views=int(m.num_views),
-    anchor_grid=tuple(m.anchor_grid),
     bev_grid=tuple(m.bev_grid),
     bev_layers=int(m.bev_layers),
     d_model=int(m.d_model),
@@ -74,11 +89,24 @@ def model_kwargs(config: ml_collections.ConfigDict) -> dict[str, Any]:
   )
 
 
+def perception_of(config: ml_collections.ConfigDict) -> str:
+  """`model.perception` ("camera" for a run recorded before the field existed), checked."""
+  perception = config.model.get("perception", "camera")
+  if perception not in PERCEPTIONS:
+    raise ValueError(f"model.perception must be one of {PERCEPTIONS}, got {perception!r}")
+  return perception
+
+
 def backbone_weights(config: ml_collections.ConfigDict) -> tuple[str, str] | None:
   """(path, format) of `model.backbone_weights`, None when it is "" (or an older config's)."""
   path = config.model.get("backbone_weights", "")
   if not path:
     return None
+  if perception_of(config) == "bev_raster":
+    raise ValueError(
+      f"model.backbone_weights={path!r} loads a camera trunk, but model.perception='bev_raster' "
+      "has a raster stem and no camera backbone: drop model.backbone_weights"
+    )
   fmt = config.model.get("backbone_weights_format", "auto")
   if fmt not in pretrained.FORMATS:
     raise ValueError(
@@ -191,7 +219,16 @@ def train_settings(config: ml_collections.ConfigDict) -> TrainSettings:
 def feature_settings(config: ml_collections.ConfigDict) -> FeatureSettings:
   """What the feature cache holds: image and BEV sizes of `model`, the `data` feature fields."""
   m, d = config.model, config.data
+  raster = {}
+  if perception_of(config) == "bev_raster":
+    raster = dict(
+      perception="bev_raster",
+      raster_size=tuple(d.raster_size),
+      raster_pixel_size=float(d.raster_pixel_size),
+      raster_x_min=float(d.raster_x_min),
+    )
   return FeatureSettings(
+    **raster,
     image_size=tuple(m.image_size),
     bev_size=tuple(m.bev_size),
     future_frame_offset=int(m.future_frame_offset),

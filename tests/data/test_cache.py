@@ -98,6 +98,31 @@ def test_round_trip_equals_the_features(world, built):
     )
 
 
+def test_raster_cache_is_exact_and_holds_no_images(world, tmp_path):
+  """perception="bev_raster": the rasters come back bit for bit, no JPEG is stored."""
+  settings = dataclasses.replace(
+    TINY_SETTINGS, perception="bev_raster", raster_size=(24, 16), raster_pixel_size=2.0
+  )
+  assert settings.content_hash() != TINY_SETTINGS.content_hash()
+  report = C.build_cache(SPLIT, settings, tmp_path, 0, paths=world_paths(world), progress=False)
+  assert report.built == 7 and not report.skipped
+  cache = C.FeatureCache(tmp_path, SPLIT, settings=settings)
+  loader = _split(world).scene_loader(world_paths(world))
+  for token in cache.tokens[:3]:
+    stored = cache.load_encoded(token)
+    assert "jpeg_data" not in stored and stored["raster"].dtype == np.uint8
+    scene = loader.get_scene(token)
+    want = F.compute_features(
+      scene, maps.get_map(scene.metadata.map_name, world / "maps"), settings
+    )
+    got = cache[token]
+    assert got["images"].shape == (1, 1, 24, 16, len(F.RASTER_CHANNELS))
+    np.testing.assert_array_equal(got["images"], want["images"])
+    np.testing.assert_array_equal(got["future_images"], want["future_images"])
+    np.testing.assert_array_equal(got["bev_labels"], want["bev_labels"])
+    assert got["images"].any()
+
+
 def test_layout_manifest_and_atomic_files(built):
   cache_dir, report = built
   settings = json.loads((cache_dir / C.SETTINGS_FILE).read_text())

@@ -57,6 +57,7 @@ def hand_scene(
   names=(),
   image_frames=(CURRENT - 1, CURRENT, CURRENT + 3),
   missing=(),
+  lights=(),
 ) -> Scene:
   """A scene of `num_frames` frames (4 history) on the tiny map, images on disk.
 
@@ -68,6 +69,7 @@ def hand_scene(
     names: their class names.
     image_frames: frames whose 6 panorama images are written.
     missing: (frame, camera) images not written.
+    lights: (lane connector id, is_red) of every frame's traffic lights.
   """
   sensor_root = root / "sensors"
   frames = []
@@ -78,6 +80,7 @@ def hand_scene(
     raw["ego2global_rotation"] = np.array([np.cos(pose[2] / 2), 0, 0, np.sin(pose[2] / 2)])
     raw["ego_dynamic_state"] = [5.0, 0.5, 1.0, -0.2]
     raw["driving_command"] = np.array([0, 0, 1, 0])
+    raw["traffic_lights"] = [(c, red) for c, red in lights]
     n = len(boxes)
     raw["anns"] = {
       "gt_boxes": np.asarray(boxes, np.float64).reshape(n, 7),
@@ -315,6 +318,89 @@ def test_agent_targets_keep_the_nearest_vehicles():
   assert labels.sum() == 4 and not states[4:].any()
   states, labels = F.agent_targets(None, F.FeatureSettings(num_agents=2))
   assert not labels.any() and states.shape == (2, 5)
+
+
+# ---------------------------------------------------------------------------------------------
+# Ground-truth BEV rasters (perception="bev_raster")
+
+
+RASTER = F.FeatureSettings(perception="bev_raster", raster_size=(96, 64), raster_pixel_size=0.5)
+
+
+def raster_cell(x: float, y: float, settings: F.FeatureSettings = RASTER) -> tuple[int, int]:
+  """Raster (row, column) holding ego-frame point (x, y)."""
+  p = settings.raster_pixel_size
+  return int(np.floor((x - settings.raster_x_min) / p)), int(np.floor(y / p)) + 32
+
+
+def test_raster_channels_known_map_boxes_history_and_lights(tmp_path, tiny_map):
+  boxes = [
+    (10.0, -2.0, 0, 4.0, 2.0, 1.5, 0.0),  # vehicle on lane 11
+    (12.0, 3.0, 0, 1.0, 1.0, 1.8, 0.0),  # pedestrian on lane 12
+    (-5.0, 2.0, 0, 4.0, 2.0, 1.5, 0.0),  # vehicle behind the ego: the raster sees 8 m back
+  ]
+  names = ["vehicle", "pedestrian", "vehicle"]
+  scene = hand_scene(
+    tmp_path, boxes=boxes, names=names, image_frames=(), lights=[("31", True)]
+  )  # no camera file: the raster path reads none
+  out = F.compute_features(scene, tiny_map, RASTER)
+  raster = out["images"]
+  assert raster.shape == (1, 1, 96, 64, len(F.RASTER_CHANNELS)) and raster.dtype == np.uint8
+  assert set(np.unique(raster)) == {0, 1}
+  ch = {name: raster[0, 0, ..., k] for k, name in enumerate(F.RASTER_CHANNELS)}
+  assert ch["road"][raster_cell(5.0, 1.0)] and not ch["road"][raster_cell(5.0, -5.0)]
+  assert ch["walkway"][raster_cell(5.0, 7.0)] and ch["centerline"][raster_cell(5.0, 2.0)]
+  assert ch["road"][raster_cell(5.0, 2.0)]  # own channel: the centerline paints over nothing
+  assert ch["vehicle"][raster_cell(10.0, -2.0)] and ch["vehicle"][raster_cell(-5.0, 2.0)]
+  assert ch["pedestrian"][raster_cell(12.0, 3.0)] and not ch["pedestrian"][raster_cell(10, -2)]
+  # the boxes 0.5 s before, moved into this frame: the ego drove 2 m since, so they sit ~2 m
+  # nearer (the boxes are fixed in each frame's ego coordinates in this hand scene)
+  before_pose = local_pose(-1)
+  moved = compose(before_pose, (10.0, -2.0, 0.0))
+  assert ch["vehicle_before"][raster_cell(moved[0], moved[1])]
+  assert not ch["vehicle_before"][raster_cell(11.8, -2.0)]  # the front of the box at t
+  assert ch["vehicle"][raster_cell(11.8, -2.0)]
+  # connector 31 (global x 50..60, y -4..0; the ego at global x 30) is red
+  assert ch["red_light"][raster_cell(25.0, -2.0)] and not ch["red_light"][raster_cell(15, -2)]
+  assert not ch["green_light"].any()
+  green = F.compute_features(
+    hand_scene(tmp_path, image_frames=(), lights=[("31", False)]), tiny_map, RASTER
+  )["images"][0, 0]
+  assert green[raster_cell(25.0, -2.0) + (F.RASTER_CHANNELS.index("green_light"),)] == 1
+  assert not green[..., F.RASTER_CHANNELS.index("red_light")].any()
+  # the future teacher is the raster of frame t + 1.5 s, drawn in that frame's coordinates
+  assert out["has_future"] and out["future_images"].shape == (1, 96, 64, len(F.RASTER_CHANNELS))
+  future = F.bev_raster(scene, tiny_map, CURRENT + RASTER.future_frame_offset, RASTER)
+  np.testing.assert_array_equal(out["future_images"][0], future)
+  assert not np.array_equal(future, raster[0, 0])
+  # the targets do not depend on what the encoder sees
+  camera = F.FeatureSettings(image_size=(16, 64))
+  with_images = hand_scene(tmp_path, boxes=boxes, names=names)
+  np.testing.assert_array_equal(
+    out["bev_labels"], F.compute_features(with_images, tiny_map, camera)["bev_labels"]
+  )
+
+
+def test_raster_at_a_logs_end_has_no_future(tmp_path, tiny_map):
+  scene = hand_scene(tmp_path, num_frames=CURRENT + 2, image_frames=())
+  out = F.compute_features(scene, tiny_map, RASTER)
+  assert not out["has_future"] and not out["future_images"].any()
+
+
+def test_raster_settings_and_camera_hash():
+  camera = F.FeatureSettings()
+  assert "perception" not in camera.to_dict() and "raster_size" not in camera.to_dict()
+  assert RASTER.to_dict()["perception"] == "bev_raster"
+  assert RASTER.content_hash() != camera.content_hash()
+  assert F.FeatureSettings.from_dict(RASTER.to_dict()) == RASTER
+  assert F.FeatureSettings.from_dict(camera.to_dict()) == camera
+  with pytest.raises(ValueError, match="perception must be one of"):
+    F.FeatureSettings(perception="lidar")
+  with pytest.raises(ValueError, match="raster_size"):
+    F.FeatureSettings(raster_size=(0, 4))
+  config = load_config(ROOT / "configs" / "demo.py", ["model.perception=bev_raster"])
+  s = build.feature_settings(config)
+  assert s.perception == "bev_raster" and s.raster_size == (96, 64)
 
 
 # ---------------------------------------------------------------------------------------------

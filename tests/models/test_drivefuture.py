@@ -168,3 +168,53 @@ def test_ablation_switches_build_and_trace(overrides):
   assert ("adapter" in names) == (config.model.use_wm and config.model.use_interact)
   has_future_attn = "future_attn" in params["planner"]["blocks"][0]
   assert has_future_attn == (config.model.use_wm and config.model.use_wm_to_dit)
+
+
+def test_bev_raster_perception_trains_and_samples():
+  """The privileged-perception path: a raster stem into the same BEV tokens, the rest unchanged."""
+  config = tiny_config(["model.perception='bev_raster'"])
+  model = build.build_model(config)
+  camera = build.build_model(tiny_config())
+  assert model.perception == "bev_raster" and model.encoder.backbone.in_channels == 10
+  raster_params = nnx.state(model, nnx.Param)
+  camera_params = nnx.state(camera, nnx.Param)
+  # everything after the BEV tokens has the camera model's shapes
+  for part in ("planner", "world_model", "adapter", "tokenizer", "bev_head"):
+    assert jax.tree.map(jnp.shape, raster_params[part]) == jax.tree.map(
+      jnp.shape, camera_params[part]
+    ), part
+  batch = random_batch(config, 2)
+  assert batch.images.shape == (2, 1, 1, 48, 32, 10)
+  z_t, logits = model.encode(batch.images, batch.status)
+  n_bev = int(np.prod(config.model.bev_grid))
+  assert z_t.shape == (2, n_bev + 1, config.model.d_model)
+  assert logits.shape == (2, *config.model.bev_size, config.model.bev_classes)
+  assert model.encode_future(batch.future_images).shape == (2, n_bev, config.model.d_model)
+  params, loss = _loss_fn(model)
+  value, grads = jax.value_and_grad(loss)(params, batch)
+  assert np.isfinite(float(value))
+  assert _non_zero(grads["encoder"]["backbone"])
+  out = pfg_sample(
+    model,
+    z_t,
+    batch.ego_motion,
+    jax.random.split(jax.random.key(0), 2),
+    schedule=DDPMSchedule(),
+    config=build.sampler_config(config),
+  )
+  assert out.proposals.shape[:2] == (2, config.sampler.num_proposals)
+  assert np.isfinite(np.asarray(out.proposals)).all()
+
+
+def test_bev_raster_perception_refuses_camera_settings():
+  kwargs = build.model_kwargs(tiny_config(["model.perception='bev_raster'"]))
+  with pytest.raises(ValueError, match="one frame of one view"):
+    nnx.eval_shape(lambda: DriveFuture(**{**kwargs, "num_frames": 2}, rngs=nnx.Rngs(0)))
+  with pytest.raises(ValueError, match="raster_channels"):
+    nnx.eval_shape(lambda: DriveFuture(**{**kwargs, "raster_channels": None}, rngs=nnx.Rngs(0)))
+  with pytest.raises(ValueError, match="model.perception must be one of"):
+    build.model_kwargs(tiny_config(["model.perception='lidar'"]))
+  with pytest.raises(ValueError, match="drop model.backbone_weights"):
+    build.backbone_weights(
+      tiny_config(["model.perception='bev_raster'", "model.backbone_weights='/x.pth'"])
+    )
