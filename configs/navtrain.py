@@ -77,8 +77,9 @@ def get_config() -> ml_collections.ConfigDict:
   s.rho = paper.RHO
   s.w_tw_max = paper.W_TW_MAX
   s.nu = paper.NU
-  # medoid (design choice 7) | scorer: the GTRS-Dense scorer run scorer_run picks among the
-  # proposals ("proposals") or proposals and its vocabulary ("proposals+vocab"; "" = the run's)
+  # medoid (design choice 7) | mean (the proposals' mean pose, ours) | scorer: the GTRS-Dense
+  # scorer run scorer_run picks among the proposals ("proposals") or proposals and its
+  # vocabulary ("proposals+vocab"; "" = the run's)
   s.selection = "medoid"
   s.scorer_run = ""
   s.scorer_candidates = ""

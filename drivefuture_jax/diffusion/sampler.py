@@ -97,6 +97,10 @@ def stepper_from_name(name: str) -> Stepper:
 # Settings and outputs
 
 
+SELECTIONS = ("medoid", "mean")
+"""How the sampler picks one trajectory from its proposals (a learned scorer is evaluation's)."""
+
+
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class SamplerConfig:
   """Static settings of the sampler (a change recompiles; the weights are an argument).
@@ -110,7 +114,9 @@ class SamplerConfig:
     use_kinematic_extrap: the kinematic guidance source.
     guidance: the weight schedule `make_sample_fn` and `pfg_sample` tabulate when no
       `StepWeights` are passed.
-    selection: 'medoid' (design choice 7: the proposal closest to the proposals' mean).
+    selection: 'medoid' (design choice 7: the proposal closest to the proposals' mean) or
+      'mean' (the mean of the proposals' poses, headings averaged on the circle; not itself a
+      proposal). One of `SELECTIONS`.
     trace: also return a `SamplerTrace` of every step.
   """
 
@@ -128,8 +134,10 @@ class SamplerConfig:
       raise ValueError(
         f"stepper must be a Stepper such as DDPMStep() or DDIMStep(), got {self.stepper!r}"
       )
-    if self.selection != "medoid":
-      raise ValueError(f"selection must be 'medoid' without a scorer, got {self.selection!r}")
+    if self.selection not in SELECTIONS:
+      raise ValueError(
+        f"selection must be one of {SELECTIONS} without a scorer, got {self.selection!r}"
+      )
     if self.num_proposals < 1:
       raise ValueError(f"num_proposals must be >= 1, got {self.num_proposals}")
     if self.num_steps < 1:
@@ -170,8 +178,9 @@ class SamplerOutput:
 
   Attributes:
     proposals: (B, P, T, 3) trajectories (x, y, heading).
-    selected: (B, T, 3) the selected proposal.
-    selected_index: (B,) its index among the P.
+    selected: (B, T, 3) the selected trajectory.
+    selected_index: (B,) the index of the medoid among the P (the selected proposal under
+      `selection="medoid"`; the proposal nearest the mean under `"mean"`).
     actions: (B, P, T, C) the final a_0.
     trace: a `SamplerTrace` when `SamplerConfig.trace`, else None.
   """
@@ -188,6 +197,14 @@ def select_medoid(trajectories: Array) -> Array:
   xy = trajectories[..., :2]
   dist = jnp.linalg.norm(xy - xy.mean(axis=1, keepdims=True), axis=-1).sum(-1)
   return jnp.argmin(dist, axis=1)
+
+
+def mean_trajectory(trajectories: Array) -> Array:
+  """The proposals' mean pose per step, headings averaged on the circle: (B, P, T, 3) -> (B, T, 3)."""
+  xy = trajectories[..., :2].mean(axis=1)
+  h = trajectories[..., 2]
+  heading = jnp.arctan2(jnp.sin(h).mean(axis=1), jnp.cos(h).mean(axis=1))
+  return jnp.concatenate([xy, heading[..., None]], axis=-1)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -481,7 +498,10 @@ def pfg_sample(
   a_final, ys = jax.lax.scan(step, a_init, xs)
   proposals = action_to_trajectory(a_final, model.traj_mean, model.traj_std)
   idx = select_medoid(proposals)
-  selected = jnp.take_along_axis(proposals, idx[:, None, None, None], axis=1)[:, 0]
+  if config.selection == "mean":
+    selected = mean_trajectory(proposals)
+  else:
+    selected = jnp.take_along_axis(proposals, idx[:, None, None, None], axis=1)[:, 0]
   trace = None
   if config.trace:
     trace = SamplerTrace(actions=ys[0], x0=ys[1], w_kin=weights.w_kin, w_tw=weights.w_tw)

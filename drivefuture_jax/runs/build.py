@@ -142,7 +142,7 @@ def guidance_schedule(config: ml_collections.ConfigDict) -> PFGSchedule:
   return PFGSchedule(w_kin_max=s.w_kin_max, rho=s.rho, w_tw_max=s.w_tw_max, nu=s.nu)
 
 
-SELECTIONS = ("medoid", "scorer")
+SELECTIONS = ("medoid", "mean", "scorer")
 
 
 def sampler_config(config: ml_collections.ConfigDict) -> SamplerConfig:
@@ -157,9 +157,9 @@ def sampler_config(config: ml_collections.ConfigDict) -> SamplerConfig:
     use_dspcfg=bool(s.use_dspcfg),
     use_kinematic_extrap=bool(s.use_kinematic_extrap),
     guidance=guidance_schedule(config),
-    # The sampler itself selects the medoid; with selection="scorer" evaluation re-selects with
-    # the scorer run (`runs.evaluation.scorer_selection`).
-    selection="medoid",
+    # The sampler selects the medoid or the mean; with selection="scorer" it gives the medoid
+    # and evaluation re-selects with the scorer run (`runs.evaluation.scorer_selection`).
+    selection="medoid" if s.selection == "scorer" else s.selection,
   )
 
 

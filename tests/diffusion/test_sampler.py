@@ -20,6 +20,7 @@ from drivefuture_jax.diffusion.sampler import (
   branches_of,
   guided_noise,
   make_sample_fn,
+  mean_trajectory,
   null_branch,
   null_kin_branch,
   pfg_combine,
@@ -264,6 +265,20 @@ def test_medoid_selection():
   traj = jnp.zeros((1, 4, 8, 3)).at[0, :, :, 0].set(jnp.array([0.0, 1.0, 2.0, 10.0])[:, None])
   # mean x is 3.25: proposal 2 (x=2) is closest
   assert int(select_medoid(traj)[0]) == 2
+
+
+def test_mean_selection_averages_poses_and_headings_on_the_circle():
+  traj = np.zeros((1, 3, 8, 3))
+  traj[0, :, :, 0] = np.array([1.0, 2.0, 6.0])[:, None]
+  traj[0, :, :, 1] = np.array([0.0, 0.3, -0.6])[:, None]
+  traj[0, :, :, 2] = np.array([np.pi - 0.1, -np.pi + 0.1, np.pi])[:, None]  # around +-pi
+  got = np.asarray(mean_trajectory(jnp.asarray(traj)))
+  np.testing.assert_allclose(got[0, :, 0], 3.0, rtol=1e-6)
+  np.testing.assert_allclose(got[0, :, 1], -0.1, atol=1e-6)
+  np.testing.assert_allclose(np.abs(got[0, :, 2]), np.pi, atol=1e-6)  # not the arithmetic ~1.05
+  assert SamplerConfig(selection="mean").selection == "mean"
+  with pytest.raises(ValueError, match="selection must be one of"):
+    SamplerConfig(selection="scorer")
 
 
 def test_steppers_are_values():

@@ -76,6 +76,7 @@ def test_record_is_json_ready_and_settings_are_frozen():
 
 def test_selection_is_medoid_in_the_sampler_and_checked():
   assert build.sampler_config(tiny_config(["sampler.selection='scorer'"])).selection == "medoid"
+  assert build.sampler_config(tiny_config(["sampler.selection='mean'"])).selection == "mean"
   with pytest.raises(ValueError, match="sampler.selection"):
     build.sampler_config(tiny_config(["sampler.selection='best'"]))
 
