@@ -34,7 +34,6 @@ from pathlib import Path
 
 from drivefuture_jax.data.errors import NavsimDataError
 from drivefuture_jax.data.paths import NavsimPaths
-from drivefuture_jax.metrics.pdm.split_caches import default_workers
 from drivefuture_jax.metrics.pdm.split_scoring import (
   METRICS,
   coverage_warnings,
@@ -75,7 +74,11 @@ def build_parser() -> argparse.ArgumentParser:
     help="folder for scores.csv etc. (needed with --predictions)",
   )
   parser.add_argument(
-    "--workers", type=int, default=None, help="metric-cache processes (default: CPUs, <= 8)"
+    "--workers",
+    type=int,
+    default=None,
+    help="metric-cache processes (default: the CPUs this process may use, fewer for a few "
+    "scenes: 1 per 128 caches to build)",
   )
   parser.add_argument(
     "--human-filter",
@@ -151,7 +154,7 @@ def _score_file(args) -> dict:
     source=args.predictions,
     metric=args.metric,
     output_dir=args.output,
-    workers=args.workers or default_workers(),
+    workers=args.workers,
     human_filter=args.human_filter,
     progress=not args.no_progress,
     traffic=_traffic(args),
@@ -201,7 +204,7 @@ def _run_planner(args, overrides) -> dict:
     metric=args.metric,
     batch_size=args.batch_size,
     num_plots=args.num_plots,
-    workers=args.workers or default_workers(),
+    workers=args.workers,
     human_filter=args.human_filter,
     traffic=_traffic(args),
     progress=not args.no_progress,

@@ -13,6 +13,9 @@ GTRS-Dense scorer's argmax with `scorer=RUN`, `scorer.select.score_proposals`) -
   plots/<token>.png           BEV plots of a few scenes: map raster, agents, proposals coloured
                               by their PDM score, the selected and the human trajectory
 
+A baseline needs no feature cache: it plans from the ego status and the human future read from
+the split's logs (`scene_ego_inputs`), and its plots draw the scene from the logs and the map.
+
 Resumable: sampled batches are kept in proposals_parts/ and scores.csv is appended row by row,
 so a rerun continues where an interrupted one stopped. Each token's noise comes from its own key
 (fold_in(seed, crc32(token))), so results do not depend on batching or on resuming.
@@ -33,14 +36,17 @@ import numpy as np
 from flax import nnx
 
 from drivefuture_jax import viz
-from drivefuture_jax.data import pipeline
+from drivefuture_jax.data import features as scene_features
+from drivefuture_jax.data import maps, pipeline
 from drivefuture_jax.data.paths import NavsimPaths
+from drivefuture_jax.data.scenes import Scene, SceneLoader
 from drivefuture_jax.data.splits import resolve_split
 from drivefuture_jax.diffusion.sampler import make_sample_fn
 from drivefuture_jax.metrics.pdm import scorer, split_caches
 from drivefuture_jax.metrics.pdm.split_scoring import METRICS, score_predictions
 from drivefuture_jax.metrics.submission import write_submission
 from drivefuture_jax.models.trajectory_tokenizer import kinematic_rollout
+from drivefuture_jax.paper import HORIZON
 from drivefuture_jax.progress import progress_bar
 from drivefuture_jax.runs import build
 from drivefuture_jax.runs.cache import open_feature_cache
@@ -54,6 +60,8 @@ from drivefuture_jax.scorer.select import SelectionWeights, check_candidates, sc
 from drivefuture_jax.training import mesh as mesh_lib
 
 BASELINES = ("constant_velocity", "kinematic", "human")
+BASELINE_HORIZON = HORIZON
+"""Poses of a baseline's trajectory: NAVSIM's 8 at 0.5 s, what the PDM score takes."""
 
 
 def token_keys(tokens, seed: int) -> jax.Array:
@@ -63,11 +71,15 @@ def token_keys(tokens, seed: int) -> jax.Array:
   return jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.asarray(ids))
 
 
-def baseline_trajectories(name: str, batch: Mapping[str, np.ndarray], horizon: int = 8):
-  """Trajectories (B, T, 3) of a baseline planner from a batch of features.
+def baseline_trajectories(
+  name: str, batch: Mapping[str, np.ndarray], horizon: int = BASELINE_HORIZON
+) -> np.ndarray:
+  """Trajectories (B, T, 3) of a baseline planner from a batch of features or
+  `scene_ego_inputs` (`ego_motion`, and for "human" `trajectory` and `has_trajectory`).
 
   constant_velocity: NAVSIM's ConstantVelocityAgent, the current speed straight ahead;
-  kinematic: the constant-acceleration rollout tau^kin of the paper;
+  kinematic: the constant-acceleration rollout tau^kin of the paper, clamped at standstill
+  (`kinematic_rollout`);
   human: the logged future (where a scene has none, e.g. stage-2 scenes, constant velocity).
   """
   motion = np.asarray(batch["ego_motion"], np.float64)
@@ -219,17 +231,77 @@ def scorer_planner(scorer: LoadedScorer):
   return plan_batch
 
 
-def baseline_planner(name: str):
-  def plan_batch(batch):
-    host = {
-      k: np.asarray(v)
-      for k, v in batch.items()
-      if k in ("ego_motion", "trajectory", "has_trajectory")
-    }
-    traj = baseline_trajectories(name, host)
-    return traj[:, None], traj
+def scene_ego_inputs(
+  loader: SceneLoader, tokens, *, horizon: int = BASELINE_HORIZON, progress: bool = False
+) -> dict[str, np.ndarray]:
+  """What a baseline plans from, read from the scenes' logs (no sensor file, no feature cache).
 
-  return plan_batch
+  The same functions as the feature cache's `ego_motion`, `trajectory` and `has_trajectory`
+  (`data.features.ego_motion`, `trajectory_target`), so the values are those a cache holds.
+
+  Args:
+    loader: the split's scene loader (`sensors=False` is enough).
+    tokens: the tokens, in the order of the rows.
+    horizon: T, poses of the human future.
+    progress: show a progress bar.
+
+  Returns:
+    `token` (N,) str, `ego_motion` (N, 4) float32, `trajectory` (N, T, 3) float32 and
+    `has_trajectory` (N,) bool.
+  """
+  tokens = [str(t) for t in tokens]
+  motion = np.zeros((len(tokens), 4), np.float32)
+  trajectory = np.zeros((len(tokens), horizon, 3), np.float32)
+  has = np.zeros((len(tokens),), bool)
+  bar = progress_bar(tokens, desc="ego status", unit="token", disable=not progress)
+  for i, token in enumerate(bar):
+    scene = loader.get_scene(token)
+    motion[i] = scene_features.ego_motion(scene)
+    trajectory[i], has[i] = scene_features.trajectory_target(scene, horizon)
+  return {
+    "token": np.asarray(tokens, dtype=np.str_),
+    "ego_motion": motion,
+    "trajectory": trajectory,
+    "has_trajectory": has,
+  }
+
+
+def plan_baseline(
+  name: str, loader: SceneLoader, *, output: pathlib.Path, progress: bool = True
+) -> dict[str, np.ndarray]:
+  """A baseline's trajectory for every token of the loader, planned from `scene_ego_inputs`.
+
+  Writes `output/proposals.npz` (each scene's one trajectory is also its only proposal) and
+  returns it as a dict.
+  """
+  if name not in BASELINES:
+    raise ValueError(f"unknown baseline {name!r}; choose from {BASELINES}")
+  inputs = scene_ego_inputs(loader, loader.tokens, progress=progress)
+  selected = baseline_trajectories(name, inputs).astype(np.float32)
+  result = {"tokens": inputs["token"], "proposals": selected[:, None], "selected": selected}
+  _save_part(output / "proposals.npz", **result)
+  return result
+
+
+def scene_plot_features(
+  scene: Scene, settings: scene_features.FeatureSettings, maps_root
+) -> dict[str, np.ndarray]:
+  """What `viz.plot_bev_features` draws, from a scene's logs and its map (no sensor file):
+  the BEV labels, the agent boxes and the human future, computed as the feature cache does."""
+  frame = scene.current_frame
+  nuplan_map = maps.get_map(scene.metadata.map_name, maps_root)
+  states, labels = scene_features.agent_targets(frame.annotations, settings)
+  trajectory, has = scene_features.trajectory_target(scene, BASELINE_HORIZON)
+  return {
+    "token": np.asarray(scene.token),
+    "bev_labels": scene_features.bev_semantic_map(
+      nuplan_map, frame.ego_pose, frame.annotations, settings
+    ),
+    "agent_states": states,
+    "agent_labels": labels,
+    "trajectory": trajectory,
+    "has_trajectory": np.bool_(has),
+  }
 
 
 def evaluate_planner(
@@ -243,7 +315,7 @@ def evaluate_planner(
   metric: str = "epdms",
   batch_size: int = 8,
   num_plots: int = 4,
-  workers: int = 1,
+  workers: int | None = None,
   human_filter: str = "post_fix",
   traffic: str | None = None,
   progress: bool = True,
@@ -258,11 +330,13 @@ def evaluate_planner(
     split: split name or YAML path.
     output: output folder.
     workdir, checkpoint: the trained model (see `load_trained_model`), or
-    baseline: one of BASELINES instead of a model.
+    baseline: one of BASELINES instead of a model (planned from the logs' ego status; no
+      feature cache is opened or built).
     metric: "pdms" or "epdms".
     batch_size: scenes per sampler call.
     num_plots: BEV plots written to output/plots.
-    workers: metric-cache processes.
+    workers: metric-cache processes; None: `split_caches.default_workers` of the caches to
+      build (the CPUs this process may use; this process alone for a few caches).
     human_filter: the v2 human filter variant.
     traffic: "log_replay" or "reactive_idm"; None: NAVSIM's choice for the split.
     progress: progress bars.
@@ -284,7 +358,7 @@ def evaluate_planner(
       raise ValueError(f"unknown baseline {baseline!r}; choose from {BASELINES}")
     if scorer is not None:
       raise ValueError("a scorer selects among a model's proposals: pass --workdir, not --baseline")
-    plan_batch, planner = baseline_planner(baseline), f"baseline:{baseline}"
+    plan_batch, planner = None, f"baseline:{baseline}"
   elif scorer is not None and workdir is None and checkpoint is None:
     scorer_run = load_trained_scorer(scorer)
     check_scorer_inputs(scorer_run, config)
@@ -326,7 +400,6 @@ def evaluate_planner(
       "workdir": str(scorer_run.workdir.resolve()),
       "step": scorer_run.step,
     }
-  cache = open_feature_cache(config, split, progress=progress)
   identity = {
     "planner": planner,
     "split": str(split),
@@ -336,10 +409,25 @@ def evaluate_planner(
   if selection is not None:
     # Only with a scorer: folders of medoid evaluations keep the identity they were written with.
     identity["scorer"] = selection
-  check_output_identity(output, identity)
-  planned = plan_split(
-    cache, batch_size=batch_size, output=output, plan_batch=plan_batch, progress=progress
-  )
+  cache = None
+  if baseline is not None:
+    paths = NavsimPaths.from_env()
+    loader = (
+      resolve_split(split, paths) if isinstance(split, str | os.PathLike) else split
+    ).scene_loader(paths, sensors=False)
+    check_output_identity(output, identity)
+    planned = plan_baseline(baseline, loader, output=output, progress=progress)
+    settings, maps_root = build.feature_settings(config), paths.require_maps()
+
+    def features_of(token):
+      return scene_plot_features(loader.get_scene(token), settings, maps_root)
+  else:
+    cache = open_feature_cache(config, split, progress=progress)
+    check_output_identity(output, identity)
+    planned = plan_split(
+      cache, batch_size=batch_size, output=output, plan_batch=plan_batch, progress=progress
+    )
+    features_of = cache.__getitem__
   predictions = dict(zip(planned["tokens"].tolist(), planned["selected"], strict=True))
   summary = score_predictions(
     split,
@@ -354,10 +442,11 @@ def evaluate_planner(
   summary["planner"] = planner
   if selection is not None:
     summary["scorer"] = summary_scorer
-  summary["feature_cache_skipped"] = dict(cache.skipped)
+  if cache is not None:
+    summary["feature_cache_skipped"] = dict(cache.skipped)
   write_submission_file(output / "submission.pkl", split, predictions, team=team)
   plots = write_plots(
-    output / "plots", cache, planned, split=split, metric=metric, num_plots=num_plots
+    output / "plots", features_of, planned, split=split, metric=metric, num_plots=num_plots
   )
   summary["outputs"] = {
     "scores": str(output / "scores.csv"),
@@ -413,8 +502,14 @@ def write_submission_file(path, split, predictions, *, team=None) -> None:
   write_submission(path, team=team, first_stage_predictions=first, second_stage_predictions=second)
 
 
-def write_plots(folder, cache, planned, *, split, metric, num_plots: int) -> list[pathlib.Path]:
-  """BEV plots of the first `num_plots` tokens, proposals coloured by their PDM score."""
+def write_plots(
+  folder, features_of, planned, *, split, metric, num_plots: int
+) -> list[pathlib.Path]:
+  """BEV plots of the first `num_plots` tokens, proposals coloured by their PDM score.
+
+  `features_of(token)` gives what `viz.plot_bev_features` draws: a feature cache's entry
+  (`cache.__getitem__`), or `scene_plot_features` of the token's scene.
+  """
   if num_plots <= 0:
     return []
   folder = pathlib.Path(folder)
@@ -422,7 +517,7 @@ def write_plots(folder, cache, planned, *, split, metric, num_plots: int) -> lis
   scores = proposal_scores(split, planned, metric=metric, tokens=planned["tokens"][:num_plots])
   written = []
   for i, token in enumerate(planned["tokens"][:num_plots].tolist()):
-    features = cache[token]
+    features = features_of(token)
     fig = viz.plot_bev_features(
       features,
       proposals=planned["proposals"][i],

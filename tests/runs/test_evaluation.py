@@ -1,15 +1,25 @@
 """Evaluation's pieces that need no trained model: baselines, per-token noise, output identity."""
 
+import csv
+import pathlib
+
 import jax
 import numpy as np
 import pytest
 
+from drivefuture_jax.data.paths import NavsimPaths
+from drivefuture_jax.data.splits import resolve_split
+from drivefuture_jax.metrics.pdm.split_scoring import score_predictions
+from drivefuture_jax.runs.cache import open_feature_cache
 from drivefuture_jax.runs.evaluation import (
   BASELINES,
   baseline_trajectories,
   check_output_identity,
+  evaluate_planner,
+  scene_ego_inputs,
   token_keys,
 )
+from tests.conftest import tiny_config
 
 
 def test_token_keys_do_not_depend_on_batching():
@@ -45,3 +55,65 @@ def test_output_identity_refuses_another_planner(tmp_path):
   check_output_identity(tmp_path, dict(identity))  # the same evaluation resumes
   with pytest.raises(ValueError, match="differs in sampler"):
     check_output_identity(tmp_path, {**identity, "sampler": {"num_steps": 20}})
+
+
+def test_a_baseline_reads_the_logs_and_builds_no_feature_cache(tiny_world, tmp_path, monkeypatch):
+  """Baselines plan from the logs' ego status: no feature cache folder appears, and every
+  token's scores equal those of the same baseline planned from a feature cache's entries."""
+  for k, v in tiny_world.items():
+    monkeypatch.setenv(k, v)
+  monkeypatch.setenv("NAVSIM_EXP_ROOT", str(tmp_path / "exp"))
+  config = tiny_config()
+  paths = NavsimPaths.from_env()
+  split = "synthetic_test"
+  out = tmp_path / "cv"
+  summary = evaluate_planner(
+    config, split, out, baseline="constant_velocity", num_plots=1, progress=False, workers=1
+  )
+  assert sorted(p.name for p in (tmp_path / "exp").iterdir()) == ["metric_cache"]
+  assert not (tmp_path / "exp" / "training_cache").exists()
+  assert "feature_cache_skipped" not in summary
+  assert (
+    len(summary["outputs"]["plots"]) == 1
+    and pathlib.Path(summary["outputs"]["plots"][0]).stat().st_size > 0
+  )
+  planned = np.load(out / "proposals.npz")
+  assert planned["proposals"].shape == (len(planned["tokens"]), 1, 8, 3)
+
+  # the feature cache's path: the same inputs, the same trajectories, the same scores
+  cache = open_feature_cache(config, split, paths=paths, progress=False)
+  assert sorted(cache.tokens) == sorted(planned["tokens"].tolist())
+  loader = resolve_split(split, paths).scene_loader(paths, sensors=False)
+  inputs = scene_ego_inputs(loader, cache.tokens)
+  for i, token in enumerate(cache.tokens):
+    entry = cache[token]
+    for key in ("ego_motion", "trajectory", "has_trajectory"):
+      np.testing.assert_array_equal(inputs[key][i], entry[key], err_msg=f"{token} {key}")
+  from_cache = {
+    k: np.stack([np.asarray(cache[t][k]) for t in cache.tokens])
+    for k in ("ego_motion", "trajectory", "has_trajectory")
+  }
+  for name in BASELINES:
+    trajs = baseline_trajectories(name, from_cache).astype(np.float32)
+    reference = score_predictions(
+      split,
+      dict(zip(cache.tokens, trajs, strict=True)),
+      output_dir=tmp_path / f"ref_{name}",
+      workers=1,
+      progress=False,
+    )
+    got = (
+      summary
+      if name == "constant_velocity"
+      else evaluate_planner(
+        config, split, tmp_path / name, baseline=name, num_plots=0, progress=False, workers=1
+      )
+    )
+    assert got["score"] == reference["score"], name
+    rows = lambda folder: sorted(
+      csv.DictReader((folder / "scores.csv").open()), key=lambda r: r["token"]
+    )
+    assert rows(tmp_path / f"ref_{name}") == rows(
+      out if name == "constant_velocity" else tmp_path / name
+    )
+  assert reference["score"] > 0.5  # human: the comparison is not between empty score files

@@ -148,7 +148,7 @@ def build_metric_caches(
   version: str,
   paths: NavsimPaths | None = None,
   tokens: Iterable[str] | None = None,
-  workers: int = 1,
+  workers: int | None = None,
   force: bool = False,
   progress: bool = True,
 ) -> MetricCacheReport:
@@ -159,7 +159,8 @@ def build_metric_caches(
     version: "v1" (PDMS, 5 s) or "v2" (EPDMS, 4 s).
     paths: data roots (default: environment); NAVSIM_EXP_ROOT and NUPLAN_MAPS_ROOT are needed.
     tokens: tokens to cache (default: all of the loader's).
-    workers: processes; 1 builds in this process.
+    workers: processes; 1 builds in this process; None: `default_workers` of the caches to
+      build (the CPUs this process may use, in this process for a few).
     force: rebuild existing caches.
     progress: show a progress bar (`drivefuture_jax.progress`).
 
@@ -198,6 +199,8 @@ def build_metric_caches(
       report.failed[token] = reason
     bar.update(1)
 
+  if workers is None:
+    workers = default_workers(len(todo))
   if workers <= 1 or len(todo) <= 1:
     for _, task, path in todo:
       done(*build_one(task, maps_root, version, str(path)), path)
@@ -213,10 +216,21 @@ def build_metric_caches(
   return report
 
 
-def default_workers() -> int:
-  """Worker processes to use by default: the CPUs this process may run on, at most 8."""
+MIN_TASKS_PER_WORKER = 128
+"""Metric caches each spawned worker must have to build before it pays: a worker first imports
+JAX and SciPy and loads the maps (5-10 s) where a synthetic scene's cache takes 0.2-0.3 s (on a
+busy 2-core machine 162 synthetic caches took 48 s in one process and 77 s with 2 workers)."""
+
+
+def default_workers(tasks: int | None = None) -> int:
+  """Worker processes to use by default: the CPUs this process may run on (its affinity mask,
+  which a container's or `taskset`'s limit narrows; `os.cpu_count()` where the platform has
+  none), and with `tasks` no more than one per `MIN_TASKS_PER_WORKER` of them (1: this
+  process)."""
   try:
     n = len(os.sched_getaffinity(0))
   except AttributeError:
     n = os.cpu_count() or 1
-  return max(1, min(8, n))
+  if tasks is not None:
+    n = min(n, tasks // MIN_TASKS_PER_WORKER)
+  return max(1, n)

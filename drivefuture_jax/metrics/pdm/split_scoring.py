@@ -380,7 +380,7 @@ def score_predictions(
   metric: str = "epdms",
   output_dir: str | os.PathLike,
   paths: NavsimPaths | None = None,
-  workers: int = 1,
+  workers: int | None = None,
   human_filter: str = "post_fix",
   progress: bool = True,
   traffic: str | None = None,
@@ -398,7 +398,8 @@ def score_predictions(
     output_dir: folder for scores.csv and summary.json (an existing scores.csv is resumed).
     paths: data roots (default: environment: OPENSCENE_DATA_ROOT, NUPLAN_MAPS_ROOT,
       NAVSIM_EXP_ROOT).
-    workers: processes for building metric caches.
+    workers: processes for building metric caches; None: `split_caches.default_workers` of
+      the caches to build.
     human_filter: v2 human filter, "post_fix", "pre_fix" or "off" (`ScorerConfig`).
     progress: show progress bars.
     traffic: "log_replay" or "reactive_idm"; None picks NAVSIM's: reactive IDM traffic for

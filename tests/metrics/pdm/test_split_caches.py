@@ -1,5 +1,7 @@
 """A split's metric caches: built once, reused, refused and rebuilt when stale."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -46,3 +48,35 @@ def test_metric_cache_of_an_older_format_is_refused_and_rebuilt(world, test_spli
   assert (again.stale, again.built, again.reused) == (1, 1, len(loader.tokens) - 1)
   assert metric_cache.cache_format(path) == metric_cache.CACHE_FORMAT
   assert again.load(token).token == token
+
+
+def test_default_workers_are_the_usable_cpus_and_pay_for_their_start(monkeypatch):
+  monkeypatch.setattr(split_caches.os, "sched_getaffinity", lambda pid: {0, 3, 5})
+  monkeypatch.setattr(split_caches.os, "cpu_count", lambda: 64)  # the affinity mask wins
+  assert split_caches.default_workers() == 3
+  per = split_caches.MIN_TASKS_PER_WORKER
+  assert split_caches.default_workers(10 * per) == 3
+  assert split_caches.default_workers(2 * per) == 2
+  assert split_caches.default_workers(per - 1) == 1  # a few caches: this process builds them
+  assert split_caches.default_workers(0) == 1
+  monkeypatch.delattr(split_caches.os, "sched_getaffinity")  # platforms without affinity
+  assert split_caches.default_workers() == 64
+  monkeypatch.setattr(split_caches.os, "cpu_count", lambda: None)
+  assert split_caches.default_workers() == 1
+
+
+def test_metric_caches_without_a_worker_count_size_the_pool_by_the_work(
+  world, test_split, monkeypatch, tmp_path
+):
+  """workers=None asks `default_workers` with the number of caches still to build."""
+  asked = []
+  monkeypatch.setattr(split_caches, "default_workers", lambda tasks=None: asked.append(tasks) or 1)
+  paths = dataclasses.replace(world[1], navsim_exp_root=tmp_path / "exp")
+  _, loader = test_split
+  tokens = loader.tokens[:2]
+  report = split_caches.build_metric_caches(
+    loader, version="v2", paths=paths, tokens=tokens, progress=False
+  )
+  assert sorted(report.files) == sorted(tokens) and asked == [2]
+  split_caches.build_metric_caches(loader, version="v2", paths=paths, tokens=tokens, progress=False)
+  assert asked == [2, 0]  # all reused
