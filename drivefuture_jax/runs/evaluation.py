@@ -122,13 +122,19 @@ def plan_split(
   cache; `extras` is a dict of more per-scene arrays (B, ...) to keep (the scorer's scores).
 
   Batches already in `output/proposals_parts/` are not planned again. Writes
-  `output/proposals.npz` and returns it as a dict.
+  `output/proposals.npz` (tokens, proposals, selected, the human future `human` (N, T, 3) with
+  `has_human` (N,), and the extras) and returns it as a dict.
   """
   parts = _parts_dir(output)
   parts.mkdir(parents=True, exist_ok=True)
   mesh = mesh_lib.make_mesh()
   bs = batch_size - batch_size % mesh.devices.size or mesh.devices.size
-  it = pipeline.eval_iterator(cache, global_batch_size=bs, sharding=mesh_lib.batch_sharding(mesh))
+  it = pipeline.eval_iterator(
+    cache,
+    global_batch_size=bs,
+    sharding=mesh_lib.batch_sharding(mesh),
+    extra_fields=("has_trajectory",),
+  )
   n_batches = -(-len(cache) // bs)
   try:
     for i, batch in enumerate(
@@ -145,6 +151,8 @@ def plan_split(
         tokens=np.asarray(batch["token"])[valid],
         proposals=np.asarray(proposals, np.float32)[valid],
         selected=np.asarray(selected, np.float32)[valid],
+        human=np.asarray(batch["trajectory"], np.float32)[valid],
+        has_human=np.asarray(batch["has_trajectory"])[valid],
         **extras,
       )
   finally:
@@ -153,6 +161,26 @@ def plan_split(
   result = {k: np.concatenate([d[k] for d in loaded]) for k in loaded[0].files}
   _save_part(output / "proposals.npz", **result)
   return result
+
+
+def endpoint_spread(trajectories: np.ndarray) -> np.ndarray:
+  """RMS distance (m) of the endpoints from their mean over the trajectories' axis:
+  (..., N, T, 3) -> (...). Of a scene's proposals, how sure the planner is; of a split's human
+  futures, how wide the data are (the convergence diagnostic compares the two)."""
+  end = np.asarray(trajectories, np.float64)[..., -1, :2]
+  return np.sqrt(((end - end.mean(axis=-2, keepdims=True)) ** 2).sum(-1).mean(-1))
+
+
+def spread_summary(planned: Mapping[str, np.ndarray]) -> dict[str, float]:
+  """`proposal_spread_m` (the mean over scenes of `endpoint_spread` of their proposals) and
+  `human_spread_m` (`endpoint_spread` of the split's human futures) of `plan_split`'s output."""
+  out = {}
+  proposals = planned.get("proposals")
+  if proposals is not None and proposals.ndim == 4 and proposals.shape[1] > 1:
+    out["proposal_spread_m"] = float(endpoint_spread(proposals).mean())
+  if "human" in planned and planned["has_human"].sum() > 1:
+    out["human_spread_m"] = float(endpoint_spread(planned["human"][planned["has_human"]]))
+  return out
 
 
 def model_planner(
@@ -440,6 +468,7 @@ def evaluate_planner(
     progress=progress,
   )
   summary["planner"] = planner
+  summary.update(spread_summary(planned))
   if selection is not None:
     summary["scorer"] = summary_scorer
   if cache is not None:

@@ -15,8 +15,10 @@ from drivefuture_jax.runs.evaluation import (
   BASELINES,
   baseline_trajectories,
   check_output_identity,
+  endpoint_spread,
   evaluate_planner,
   scene_ego_inputs,
+  spread_summary,
   token_keys,
 )
 from tests.conftest import tiny_config
@@ -117,3 +119,21 @@ def test_a_baseline_reads_the_logs_and_builds_no_feature_cache(tiny_world, tmp_p
       out if name == "constant_velocity" else tmp_path / name
     )
   assert reference["score"] > 0.5  # human: the comparison is not between empty score files
+
+
+def test_endpoint_spread_is_the_rms_distance_of_the_endpoints_from_their_mean():
+  traj = np.zeros((2, 4, 8, 3))
+  traj[0, :, -1, :2] = [[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]]  # all 1 m from 0
+  traj[1, :, -1, 0] = [0.0, 0.0, 0.0, 4.0]  # mean 1: distances 1, 1, 1, 3 -> sqrt(12 / 4)
+  traj[1, :, :-1] = 100.0  # only the endpoint counts
+  np.testing.assert_allclose(endpoint_spread(traj), [1.0, np.sqrt(3.0)])
+  human = traj[1]
+  planned = {
+    "proposals": traj,
+    "human": np.concatenate([human, np.full((1, 8, 3), 50.0)]),
+    "has_human": np.array([True, True, True, True, False]),  # the last has no logged future
+  }
+  got = spread_summary(planned)
+  np.testing.assert_allclose(got["proposal_spread_m"], (1.0 + np.sqrt(3.0)) / 2)
+  np.testing.assert_allclose(got["human_spread_m"], np.sqrt(3.0))
+  assert spread_summary({"proposals": traj[:, :1]}) == {}  # one proposal: no spread
