@@ -5,10 +5,15 @@
 Steps (each skipped when its output exists, so a rerun continues):
   1. a synthetic world in NAVSIM's formats under OUT/world (logs, sensor blobs, maps, splits);
   2. training of configs/demo.py on synthetic_train (feature cache first, then the trajectory
-     statistics of its split, design choice 4) -> OUT/train;
-  3. evaluation on synthetic_test: DriveFuture with PFG, the same model with PFG off, and the
-     constant-velocity, kinematic and human baselines -> OUT/eval/<name>;
-  4. OUT/report.md with the score table, the training curve, the guidance schedule and BEV plots.
+     statistics of its split, design choice 4), once with the paper's camera perception ->
+     OUT/train and once with ground-truth BEV rasters (`model.perception=bev_raster`, privileged
+     perception for analysis) -> OUT/train_bev_raster;
+  3. evaluation on synthetic_test: each model with PFG and with PFG off, and the
+     constant-velocity, kinematic and human baselines -> OUT/eval/<name>; each model with PFG on
+     its training split too -> OUT/eval_train/<name>;
+  4. OUT/report.md with the score tables (EPDMS with 95 % intervals, sub-scores, the proposals'
+     endpoint spread against the human one), the training curves, the guidance schedule and BEV
+     plots.
 With `--scorer` (a second, longer command; the steps above are reused when done), also:
   5. the demo-size GTRS-Dense scorer (configs/scorer_demo.py) trained on the world -> OUT/scorer;
   6. on synthetic_test and synthetic_hard_two_stage: DriveFuture with the medoid, DriveFuture with
@@ -75,6 +80,29 @@ SCORER_ARMS = (
 )
 
 
+PERCEPTIONS = ("camera", "bev_raster")
+"""The demo trains both: the paper's camera model and the privileged-perception one."""
+
+
+def demo_runs(workdirs: dict[str, pathlib.Path]) -> dict[str, dict]:
+  """Report name -> how it is evaluated: each trained model with PFG and with it off, then the
+  baselines on the same tokens."""
+  runs = {}
+  for perception, workdir in workdirs.items():
+    runs[f"DriveFuture ({perception})"] = dict(workdir=workdir, config=None)
+    runs[f"DriveFuture ({perception}), PFG off"] = dict(
+      workdir=workdir, config=["sampler.use_dspcfg=False"]
+    )
+  runs["constant velocity"] = dict(baseline="constant_velocity")
+  runs["kinematic (constant acceleration)"] = dict(baseline="kinematic")
+  runs["human"] = dict(baseline="human")
+  return runs
+
+
+def _slug(name: str) -> str:
+  return name.replace(" (", "_").replace(")", "").replace(", ", "_").replace(" ", "_").lower()
+
+
 def run_demo(
   out: pathlib.Path, *, logs: int, epochs: int, seed: int, overrides=(), scorer: bool = False
 ) -> pathlib.Path:
@@ -87,39 +115,50 @@ def run_demo(
     _log(f"1/4 generating the synthetic world ({logs} logs) in {world}")
     generate(world, num_logs=logs, seed=seed, workers=2)
   os.environ.update(NavsimPaths.of_world(world).environment())
-  config = load_config("configs/demo.py", [f"train.epochs={epochs}", *overrides])
-  workdir = out / "train"
-  _log(f"2/4 training configs/demo.py for {epochs} epochs in {workdir}")
-  train(config, workdir)
-  runs = {
-    "DriveFuture (PFG)": dict(workdir=workdir, config=None),
-    "DriveFuture, PFG off": dict(workdir=workdir, config=["sampler.use_dspcfg=False"]),
-    "constant velocity": dict(baseline="constant_velocity"),
-    "kinematic (constant acceleration)": dict(baseline="kinematic"),
-    "human": dict(baseline="human"),
-  }
-  summaries = {}
+  workdirs = {}
+  for i, perception in enumerate(PERCEPTIONS):
+    config = load_config(
+      "configs/demo.py",
+      [f"train.epochs={epochs}", f"model.perception='{perception}'", *overrides],
+    )
+    workdirs[perception] = out / ("train" if perception == "camera" else f"train_{perception}")
+    _log(
+      f"2/4 training configs/demo.py ({perception} perception) for {epochs} epochs in "
+      f"{workdirs[perception]} ({i + 1}/{len(PERCEPTIONS)})"
+    )
+    train(config, workdirs[perception])
+  runs = demo_runs(workdirs)
+  summaries, train_summaries = {}, {}
   for i, (name, run) in enumerate(runs.items()):
     _log(f"3/4 evaluating {name} on synthetic_test ({i + 1}/{len(runs)})")
-    slug = name.split(" (")[0].replace(", ", "_").replace(" ", "_").lower()
     if "workdir" in run:
-      cfg = load_run_config(workdir)
+      cfg = load_run_config(run["workdir"])
       apply_overrides(cfg, run["config"] or ())
-      summaries[name] = evaluate_planner(
-        cfg,
-        "synthetic_test",
-        out / "eval" / slug,
-        workdir=workdir,
-        num_plots=3 if run["config"] is None else 0,
-      )
+      kw = dict(workdir=run["workdir"], num_plots=3 if run["config"] is None else 0)
+      summaries[name] = evaluate_planner(cfg, "synthetic_test", out / "eval" / _slug(name), **kw)
+      if run["config"] is None:  # the training scenes beside the test scenes
+        _log(f"3/4 evaluating {name} on its training split synthetic_train")
+        train_summaries[name] = evaluate_planner(
+          cfg,
+          "synthetic_train",
+          out / "eval_train" / _slug(name),
+          workdir=run["workdir"],
+          num_plots=0,
+        )
     else:
       summaries[name] = evaluate_planner(
-        config, "synthetic_test", out / "eval" / slug, baseline=run["baseline"], num_plots=0
+        config, "synthetic_test", out / "eval" / _slug(name), baseline=run["baseline"], num_plots=0
       )
-  comparison = run_scorer_comparison(out, workdir) if scorer else None
+  comparison = run_scorer_comparison(out, workdirs["camera"]) if scorer else None
   _log("4/4 writing the report")
   report = write_report(
-    out, summaries, workdir, config, seconds=time.perf_counter() - t0, scorer=comparison
+    out,
+    summaries,
+    workdirs,
+    config,
+    seconds=time.perf_counter() - t0,
+    scorer=comparison,
+    train_summaries=train_summaries,
   )
   _log(f"done in {time.perf_counter() - t0:.0f} s: {report}")
   return report
@@ -180,47 +219,89 @@ def scorer_table(folders: dict) -> list[str]:
   return [*lines, ""]
 
 
+def score_table(summaries: dict) -> list[str]:
+  """report.md lines: each planner's EPDMS with its 95 % bootstrap interval over the tokens, the
+  sub-scores, and the proposals' endpoint spread."""
+  lines = [
+    "| planner | tokens | EPDMS [95 % interval] | "
+    + " | ".join(short for _, short in COLUMNS[:-1])
+    + " | spread (m) |",
+    "|---|---|---|" + "---|" * len(COLUMNS),
+  ]
+  for name, s in summaries.items():
+    means = s.get("means", {})
+    cells = [f"{100 * means[k]:.1f}" if k in means else "-" for k, _ in COLUMNS[:-1]]
+    units = unit_scores(pathlib.Path(s["outputs"]["scores"]).parent)
+    interval = bootstrap_interval(np.array([list(units.values())])).format()
+    spread = s.get("proposal_spread_m")
+    spread = "-" if spread is None else f"{spread:.2f}"
+    lines.append(
+      f"| {name} | {s['valid']}/{s['tokens']} | {interval} | "
+      + " | ".join(cells)
+      + f" | {spread} |"
+    )
+  return lines
+
+
 def write_report(
   out: pathlib.Path,
   summaries: dict,
-  workdir: pathlib.Path,
+  workdirs: dict[str, pathlib.Path],
   config,
   *,
   seconds: float,
   scorer: dict | None = None,
+  train_summaries: dict | None = None,
 ) -> pathlib.Path:
-  """report.md: the score table, the training curve, the guidance schedule and BEV plots (and,
-  given the scorer comparison's folders, its table)."""
+  """report.md: the score tables (test, and the training scenes), the training curves, the
+  guidance schedule and BEV plots (and, given the scorer comparison's folders, its table)."""
   figs = out / "figures"
   figs.mkdir(parents=True, exist_ok=True)
-  records = read_metrics(workdir)
   fig = Figure(figsize=(6, 3.2))
   ax = fig.subplots()
-  steps = [r["step"] for r in records]
-  for key in ("plan", "bev"):
-    ax.plot(steps, [r[key] for r in records], label=f"L_{key}")
+  for perception, workdir in workdirs.items():
+    records = [r for r in read_metrics(workdir) if r.get("split", "train") == "train"]
+    steps = [r["step"] for r in records]
+    for key in ("plan", "bev"):
+      ax.plot(steps, [r[key] for r in records], label=f"L_{key} ({perception})")
   ax.set_xlabel("step")
   ax.set_yscale("log")
-  ax.legend()
+  ax.legend(fontsize=7)
   ax.set_title("training losses")
   fig.tight_layout()
   fig.savefig(figs / "training.png", dpi=110)
   fig = viz.plot_guidance_schedule(build.guidance_schedule(config))
   fig.savefig(figs / "guidance_schedule.png", dpi=110)
 
+  human_spread = next(
+    (s["human_spread_m"] for s in summaries.values() if "human_spread_m" in s), None
+  )
   lines = [
     "# DriveFuture demo on the synthetic world",
     "",
-    f"Split `synthetic_test`, EPDMS (NAVSIM v2 scoring, post-fix human filter). Config "
-    f"`configs/demo.py`, {config.train.epochs} epochs; whole demo {seconds / 60:.1f} min.",
+    f"Split `synthetic_test`, EPDMS x 100 (NAVSIM v2 scoring, post-fix human filter) with its 95 % "
+    f"bootstrap interval over the tokens. Config `configs/demo.py`, {config.train.epochs} epochs, "
+    "trained twice: `camera` is the paper's model; `bev_raster` sees ground-truth BEV rasters "
+    "instead (privileged perception, for analysis). Spread: RMS distance of the proposals' "
+    "endpoints from their mean, averaged over scenes"
+    + (
+      f" (the split's human endpoints spread {human_spread:.2f} m: a planner that spreads as "
+      "wide has not learnt the scene)."
+      if human_spread is not None
+      else "."
+    )
+    + f" Whole demo {seconds / 60:.1f} min.",
     "",
-    "| planner | tokens | " + " | ".join(short for _, short in COLUMNS) + " |",
-    "|---|---|" + "---|" * len(COLUMNS),
+    *score_table(summaries),
   ]
-  for name, s in summaries.items():
-    means = s.get("means", {})
-    cells = [f"{100 * means[k]:.1f}" if k in means else "-" for k, _ in COLUMNS]
-    lines.append(f"| {name} | {s['valid']}/{s['tokens']} | " + " | ".join(cells) + " |")
+  if train_summaries:
+    lines += [
+      "",
+      "On the training scenes (`synthetic_train`): a planner that does no better here than on "
+      "the test scenes is under-trained, not over-fitted.",
+      "",
+      *score_table(train_summaries),
+    ]
   if scorer:
     lines += ["", *scorer_table(scorer)]
   lines += [

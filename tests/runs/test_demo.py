@@ -5,28 +5,71 @@ import json
 import numpy as np
 
 from drivefuture_jax.metrics.intervals import bootstrap_interval, paired_difference
-from drivefuture_jax.runs.demo import COLUMNS, SCORER_ARMS, scorer_table, write_report
+from drivefuture_jax.runs.demo import COLUMNS, SCORER_ARMS, demo_runs, scorer_table, write_report
 from tests.conftest import tiny_config
 
 
-def test_report_table_and_figures(tmp_path):
-  workdir = tmp_path / "train"
-  workdir.mkdir()
-  with open(workdir / "metrics.jsonl", "w") as f:
-    for step in (10, 20, 30):
-      f.write(json.dumps({"step": step, "plan": 1.0 / step, "bev": 0.5}) + "\n")
+def test_report_tables_intervals_spread_and_figures(tmp_path):
+  workdirs = {}
+  for perception in ("camera", "bev_raster"):
+    workdirs[perception] = tmp_path / f"train_{perception}"
+    workdirs[perception].mkdir()
+    with open(workdirs[perception] / "metrics.jsonl", "w") as f:
+      for step in (10, 20, 30):
+        f.write(json.dumps({"step": step, "plan": 1.0 / step, "bev": 0.5}) + "\n")
+      f.write(json.dumps({"step": 30, "split": "val", "plan": 0.1, "bev": 0.1}) + "\n")
   means = {key: 0.5 for key, _ in COLUMNS}
+  rng = np.random.default_rng(1)
+  planner_scores = rng.uniform(0.5, 0.9, 10)
+
+  def summary(name, scores, **extra):
+    folder = tmp_path / "eval" / name
+    _one_stage(folder, {f"t{i}": v for i, v in enumerate(scores)})
+    score = float(np.mean(scores))
+    return {
+      "means": {**means, "score": score},
+      "valid": len(scores),
+      "tokens": 10,
+      "outputs": {"scores": str(folder / "scores.csv")},
+      **extra,
+    }
+
   summaries = {
-    "DriveFuture (PFG)": {"means": {**means, "score": 0.71}, "valid": 10, "tokens": 10},
-    "constant velocity": {"means": means, "valid": 9, "tokens": 10},
+    "DriveFuture (camera)": summary(
+      "camera", planner_scores, proposal_spread_m=2.5, human_spread_m=8.0
+    ),
+    "constant velocity": summary("cv", np.full(9, 0.5)),
   }
-  report = write_report(tmp_path, summaries, workdir, tiny_config(), seconds=90.0)
+  train = {"DriveFuture (camera)": summary("camera_train", planner_scores[:5] + 0.05)}
+  report = write_report(
+    tmp_path, summaries, workdirs, tiny_config(), seconds=90.0, train_summaries=train
+  )
   text = report.read_text()
-  assert "| DriveFuture (PFG) | 10/10 |" in text and "| 71.0 |" in text
-  assert "| constant velocity | 9/10 |" in text
+  interval = bootstrap_interval(planner_scores[None]).format()
+  assert f"| DriveFuture (camera) | 10/10 | {interval} |" in text and "| 2.50 |" in text
+  assert "| constant velocity | 9/10 | 50.0 [50.0, 50.0] |" in text
+  assert "human endpoints spread 8.00 m" in text
+  train_interval = bootstrap_interval(planner_scores[None, :5] + 0.05).format()
+  assert "On the training scenes" in text and f"| 5/10 | {train_interval} |" in text
   assert (tmp_path / "figures" / "training.png").stat().st_size > 0
   assert (tmp_path / "figures" / "guidance_schedule.png").stat().st_size > 0
-  assert json.loads((tmp_path / "scores.json").read_text())["DriveFuture (PFG)"]["score"] == 0.71
+  scores = json.loads((tmp_path / "scores.json").read_text())
+  assert scores["DriveFuture (camera)"]["score"] == float(np.mean(planner_scores))
+
+
+def test_demo_runs_train_both_perceptions_and_the_baselines(tmp_path):
+  runs = demo_runs({"camera": tmp_path / "a", "bev_raster": tmp_path / "b"})
+  assert list(runs) == [
+    "DriveFuture (camera)",
+    "DriveFuture (camera), PFG off",
+    "DriveFuture (bev_raster)",
+    "DriveFuture (bev_raster), PFG off",
+    "constant velocity",
+    "kinematic (constant acceleration)",
+    "human",
+  ]
+  assert runs["DriveFuture (bev_raster), PFG off"]["workdir"] == tmp_path / "b"
+  assert runs["human"] == {"baseline": "human"}
 
 
 def _one_stage(folder, scores):
@@ -69,6 +112,6 @@ def test_scorer_table_intervals_and_differences_to_the_medoid(tmp_path):
   workdir.mkdir()
   (workdir / "metrics.jsonl").write_text(json.dumps({"step": 1, "plan": 1.0, "bev": 1.0}) + "\n")
   report = write_report(
-    tmp_path, {}, workdir, tiny_config(), seconds=1.0, scorer=folders
+    tmp_path, {}, {"camera": workdir}, tiny_config(), seconds=1.0, scorer=folders
   ).read_text()
   assert "## Learned scorer (GTRS-Dense)" in report and rows["DriveFuture, medoid"] in report
