@@ -2,7 +2,7 @@
 
   python -m drivefuture_jax.runs.diagnose --workdir RUN --split SPLIT --out DIR [--max-tokens N]
 
-Four measurements on a split's tokens (their feature cache, built when missing):
+Five measurements on a split's tokens (their feature cache, built when missing):
 
 (a) `latent_similarity`: per token, cosine similarity and MSE between a future latent and the
     encoded real future. The latents are the world model's Z_hat = f_psi(Z_t; phi(tau)) for the
@@ -24,11 +24,18 @@ Four measurements on a split's tokens (their feature cache, built when missing):
 (d) `guidance_scale_scores`: EPDMS (PDMS for v1 caches) of the selected proposal, the mean and
     the best proposal, with both PFG weights scaled by each factor (0 = guidance off, 1 = the
     run's schedule), same noise for every scale (the notebook's `runs.explore` helpers).
+(e) `runs.probe.probe_section`: does the encoder see the agents? Ridge regression from the BEV
+    tokens of the present frame (`model.encode`) and of the future frame (`model.encode_future`,
+    the teacher's input) to the agents' ground truth of that frame read from the logs (lead gap
+    in the ego lane, the adjacent-lane car's x and |y|, the nearest pedestrian's x and |y|,
+    presence flags, the light ahead: `metrics.perception_probe`), cross-validated by log, R^2
+    with 95 % intervals; printed as `probe:` lines. A split of one log has no cross-validation
+    by log.
 
 Outputs in DIR: diagnostics.json (every summary, per scenario family when the world has
-labels), diagnostics.md (the summary tables), latent_similarity.png, eps_branches.png,
-alpha.png and guidance_scales.png. The functions take a model or explicit arrays, so a notebook
-calls them one by one; `diagnose_run` is the whole CLI.
+labels; the probe under "probe"), diagnostics.md (the summary tables), latent_similarity.png,
+eps_branches.png, alpha.png and guidance_scales.png. The functions take a model or explicit
+arrays, so a notebook calls them one by one; `diagnose_run` is the whole CLI.
 """
 
 from __future__ import annotations
@@ -59,11 +66,12 @@ from drivefuture_jax.diffusion.sampler import (
   tweedie_branch,
 )
 from drivefuture_jax.diffusion.schedules import DDPMSchedule
+from drivefuture_jax.metrics import perception_probe
 from drivefuture_jax.metrics.pdm.aggregate import finite_or_none
 from drivefuture_jax.models.adapter import pooled_future_target
 from drivefuture_jax.models.drivefuture import DriveFuture
 from drivefuture_jax.models.trajectory_tokenizer import kinematic_rollout, trajectory_to_action
-from drivefuture_jax.runs import build, explore
+from drivefuture_jax.runs import build, explore, probe
 from drivefuture_jax.runs.cache import open_feature_cache
 from drivefuture_jax.runs.evaluation import token_keys
 from drivefuture_jax.training.checkpointing import CheckpointError
@@ -468,12 +476,14 @@ class DiagnoseSettings:
     batch_size: scenes per model call.
     scales: guidance-weight factors for (d); empty skips (d) (no metric caches needed).
     seed: noise seed (the evaluation's per-token keys).
+    probe: run (e), the perception probe.
   """
 
   max_tokens: int = 64
   batch_size: int = 8
   scales: tuple[float, ...] = DEFAULT_SCALES
   seed: int = 0
+  probe: bool = True
 
   def __post_init__(self):
     if self.max_tokens < 0 or self.batch_size < 1:
@@ -514,7 +524,7 @@ def diagnose_run(
   paths: NavsimPaths | None = None,
   progress: bool = True,
 ) -> dict[str, Any]:
-  """All four diagnostics of a training run on a split; writes DIR's files.
+  """All five diagnostics of a training run on a split; writes DIR's files.
 
   Args:
     workdir: the training run (its latest checkpoint; EMA parameters when kept).
@@ -651,6 +661,16 @@ def diagnose_run(
     result["guidance_scales"] = _scale_section(planner, cache, tokens, split, settings, labels)
   elif settings.scales:
     result["guidance_scales_note"] = "the planner ignores future latents: PFG has no effect"
+
+  result["probe"] = None
+  if settings.probe:
+    say("(e) perception probe: BEV tokens -> the agents' ground truth, by log", flush=True)
+    result["probe"] = probe.probe_section(
+      planner, cache, tokens, split, batch_size=settings.batch_size, seed=settings.seed, paths=paths
+    )
+    frames = {k: result["probe"][k] for k in ("present", "future")}
+    for line in perception_probe.probe_lines(frames):
+      print(line, flush=True)
 
   (out / "diagnostics.json").write_text(json.dumps(_finite(result), indent=2) + "\n")
   (out / "diagnostics.md").write_text(markdown_summary(result))
@@ -856,6 +876,8 @@ def markdown_summary(result: Mapping[str, Any]) -> str:
         )
   else:
     lines.append(result.get("guidance_scales_note", "Skipped."))
+  lines += ["", "## (e) Perception probe", ""]
+  lines += probe.markdown_lines(result.get("probe"))
   return "\n".join(lines) + "\n"
 
 
@@ -965,17 +987,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     help="guidance-weight factors for (d), e.g. 0,0.5,1,2; empty skips (d)",
   )
   parser.add_argument("--seed", type=int, default=0, help="noise seed")
+  parser.add_argument("--no-probe", action="store_true", help="skip (e), the perception probe")
   parser.add_argument("--no-progress", action="store_true")
   args = parser.parse_args(argv)
   cache_dir = os.environ.get("DRIVEFUTURE_JAX_CACHE")
   if cache_dir:
     jax.config.update("jax_compilation_cache_dir", cache_dir)
   settings = DiagnoseSettings(
-    max_tokens=args.max_tokens, batch_size=args.batch_size, scales=args.scales, seed=args.seed
+    max_tokens=args.max_tokens,
+    batch_size=args.batch_size,
+    scales=args.scales,
+    seed=args.seed,
+    probe=not args.no_probe,
   )
   try:
     diagnose_run(args.workdir, args.split, args.out, settings, progress=not args.no_progress)
-  except (DiagnosticsError, CheckpointError, NavsimDataError) as e:
+  except (DiagnosticsError, CheckpointError, NavsimDataError, perception_probe.ProbeError) as e:
     print(f"error: {e}", file=sys.stderr)
     return 2
   return 0

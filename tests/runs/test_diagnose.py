@@ -9,8 +9,11 @@ import numpy as np
 import pytest
 from flax import nnx
 
+from drivefuture_jax.data.paths import NavsimPaths
 from drivefuture_jax.diffusion.guidance import PFGSchedule, step_weights
-from drivefuture_jax.runs import build, diagnose
+from drivefuture_jax.metrics import perception_probe
+from drivefuture_jax.runs import build, diagnose, explore, probe
+from drivefuture_jax.runs.cache import open_feature_cache
 from drivefuture_jax.training.checkpointing import Checkpointer, save_config_json
 from drivefuture_jax.training.state import TrainState
 from drivefuture_jax.training.steps import StepConfig
@@ -196,7 +199,7 @@ def _saved_run(workdir, config, model, step):
   (workdir / "batch.json").write_text(json.dumps({"steps_per_epoch": 4}))
 
 
-def test_cli_writes_its_files(tiny_world, tmp_path, monkeypatch, config, fresh):
+def test_cli_writes_its_files(tiny_world, tmp_path, monkeypatch, config, fresh, capsys):
   for k, v in tiny_world.items():
     monkeypatch.setenv(k, v)
   run = tmp_path / "run"
@@ -218,5 +221,89 @@ def test_cli_writes_its_files(tiny_world, tmp_path, monkeypatch, config, fresh):
   assert "## (a)" in text and "## (d)" in text
   for name in ("latent_similarity", "eps_branches", "alpha", "guidance_scales"):
     assert (out / f"{name}.png").stat().st_size > 0
+  # (e) on a split of one log: every quantity is reported, none cross-validated
+  pr = result["probe"]
+  assert pr["logs"] == 1 and pr["tokens"] == 3
+  assert set(pr["present"]) == set(pr["future"]) == set(perception_probe.TARGETS)
+  assert all(row["r2"] is None and row["note"] for row in pr["present"].values())
+  lines = [x for x in capsys.readouterr().out.splitlines() if x.startswith("probe:")]
+  assert len(lines) == 2 * len(perception_probe.TARGETS)
+  assert "## (e) Perception probe" in text
   # a folder that is no run: a clear error naming it
   assert diagnose.main(["--workdir", str(tmp_path / "none"), *args[2:]]) == 2
+
+
+@pytest.fixture(scope="module")
+def two_logs(tiny_world, tmp_path_factory, config, fresh):
+  """The fresh tiny model saved as a run, the feature cache of synthetic_train (the tiny
+  world's 2 training logs) and the ground truth of its tokens."""
+  env = pytest.MonkeyPatch()
+  for k, v in tiny_world.items():
+    env.setenv(k, v)
+  run = tmp_path_factory.mktemp("probe_run")
+  _saved_run(run, config, fresh, step=1)
+  paths = NavsimPaths.from_env()
+  planner = explore.load_trained_model(run)
+  cache = open_feature_cache(planner.config, "synthetic_train", paths=paths, progress=False)
+  tokens = list(cache.tokens)
+  has_future = np.array([bool(cache[t]["has_future"]) for t in tokens])
+  now, later, logs = probe.ground_truth(
+    explore.open_split("synthetic_train", paths)[1],
+    tokens,
+    has_future,
+    future_offset=build.feature_settings(planner.config).future_frame_offset,
+    maps_root=paths.require_maps(),
+    region=perception_probe.ProbeRegion(),
+  )
+  yield dict(
+    planner=planner, cache=cache, tokens=tokens, has_future=has_future, now=now, later=later
+  )
+  env.undo()
+
+
+def test_probe_of_a_run_cross_validates_by_log(two_logs, config):
+  t = two_logs
+  pr = probe.probe_section(t["planner"], t["cache"], t["tokens"], "synthetic_train", batch_size=4)
+  m = config.model
+  assert pr["logs"] == 2 and pr["features"] == m.d_model * np.prod(m.bev_grid)
+  assert pr["tokens"] == len(t["tokens"]) and pr["tokens_with_future"] == t["has_future"].sum()
+  fitted = 0
+  for frame in ("present", "future"):
+    assert set(pr[frame]) == set(perception_probe.TARGETS)
+    for name, row in pr[frame].items():
+      if row["r2"] is None:
+        assert row["note"], (frame, name)
+        continue
+      fitted += 1
+      assert row["low"] <= row["r2"] <= row["high"] <= 1.0, (frame, name, row)
+      assert row["tokens"] >= perception_probe.MIN_TOKENS and row["logs"] == 2
+  assert fitted >= 4  # the lead and the adjacent car of the tiny world, in both frames
+  lines = perception_probe.probe_lines({k: pr[k] for k in ("present", "future")})
+  assert sum(x.startswith("probe: present lead_gap ") for x in lines) == 1
+  text = "\n".join(probe.markdown_lines(pr))
+  assert "| lead_gap |" in text and probe.markdown_lines(None) == ["Skipped."]
+
+
+def test_probe_features_line_up_with_their_tokens(two_logs, monkeypatch):
+  """Features that hold the ground truth itself predict it across the logs, in both frames;
+  shuffled over the tokens they do not: features, targets and logs are paired row by row."""
+  t = two_logs
+
+  def as_features(columns):  # (N, 1, 2 per target): the value (0 where absent), its presence
+    vals = np.stack([columns[k] for k in perception_probe.TARGETS], -1)
+    return np.concatenate([np.nan_to_num(vals), np.isfinite(vals)], -1)[:, None]
+
+  def section(order):
+    monkeypatch.setattr(
+      probe,
+      "bev_tokens",
+      lambda *a, **k: (as_features(t["now"])[order], as_features(t["later"]), t["has_future"]),
+    )
+    return probe.probe_section(t["planner"], t["cache"], t["tokens"], "synthetic_train")
+
+  aligned = section(np.arange(len(t["tokens"])))
+  assert aligned["present"]["lead_gap"]["r2"] > 0.9
+  assert aligned["future"]["lead_gap"]["r2"] > 0.7
+  shuffled = section(np.random.default_rng(0).permutation(len(t["tokens"])))
+  for name in ("lead_gap", "adjacent_x", "adjacent_abs_y"):
+    assert shuffled["present"][name]["r2"] < 0.0, name
