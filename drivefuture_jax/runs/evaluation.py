@@ -299,14 +299,20 @@ def plan_baseline(
 ) -> dict[str, np.ndarray]:
   """A baseline's trajectory for every token of the loader, planned from `scene_ego_inputs`.
 
-  Writes `output/proposals.npz` (each scene's one trajectory is also its only proposal) and
-  returns it as a dict.
+  Writes `output/proposals.npz` (each scene's one trajectory is also its only proposal; the
+  human future `human` with `has_human`, as `plan_split` keeps them) and returns it as a dict.
   """
   if name not in BASELINES:
     raise ValueError(f"unknown baseline {name!r}; choose from {BASELINES}")
   inputs = scene_ego_inputs(loader, loader.tokens, progress=progress)
   selected = baseline_trajectories(name, inputs).astype(np.float32)
-  result = {"tokens": inputs["token"], "proposals": selected[:, None], "selected": selected}
+  result = {
+    "tokens": inputs["token"],
+    "proposals": selected[:, None],
+    "selected": selected,
+    "human": inputs["trajectory"],
+    "has_human": inputs["has_trajectory"],
+  }
   _save_part(output / "proposals.npz", **result)
   return result
 

@@ -81,6 +81,7 @@ def test_a_baseline_reads_the_logs_and_builds_no_feature_cache(tiny_world, tmp_p
   )
   planned = np.load(out / "proposals.npz")
   assert planned["proposals"].shape == (len(planned["tokens"]), 1, 8, 3)
+  assert summary["human_spread_m"] > 0 and "proposal_spread_m" not in summary  # one proposal
 
   # the feature cache's path: the same inputs, the same trajectories, the same scores
   cache = open_feature_cache(config, split, paths=paths, progress=False)
