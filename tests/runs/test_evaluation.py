@@ -138,3 +138,33 @@ def test_endpoint_spread_is_the_rms_distance_of_the_endpoints_from_their_mean():
   np.testing.assert_allclose(got["proposal_spread_m"], (1.0 + np.sqrt(3.0)) / 2)
   np.testing.assert_allclose(got["human_spread_m"], np.sqrt(3.0))
   assert spread_summary({"proposals": traj[:, :1]}) == {}  # one proposal: no spread
+
+
+def test_bev_raster_planner_trains_and_evaluates_from_a_raster_cache(
+  tiny_world, tmp_path, monkeypatch
+):
+  """model.perception=bev_raster end to end: its feature cache holds rasters and no JPEG, the
+  planner trains on it and evaluate_planner scores its proposals."""
+  from drivefuture_jax.runs.training import train
+
+  for k, v in tiny_world.items():
+    monkeypatch.setenv(k, v)
+  monkeypatch.setenv("NAVSIM_EXP_ROOT", str(tmp_path / "exp"))
+  config = tiny_config(["model.perception='bev_raster'", "train.epochs=1"])
+  train(config, tmp_path / "run", progress=False, max_steps=2)
+  (cache_dir,) = (tmp_path / "exp" / "training_cache").iterdir()
+  entry = np.load(next(cache_dir.glob("*/*.npz")))
+  assert "raster" in entry.files and "jpeg_data" not in entry.files
+  summary = evaluate_planner(
+    config,
+    "synthetic_test",
+    tmp_path / "eval",
+    workdir=tmp_path / "run",
+    num_plots=1,
+    progress=False,
+    workers=1,
+  )
+  assert summary["valid"] == summary["tokens"] > 0 and 0.0 <= summary["score"] <= 1.0
+  assert summary["proposal_spread_m"] > 0 and summary["human_spread_m"] > 0
+  planned = np.load(tmp_path / "eval" / "proposals.npz")
+  assert planned["proposals"].shape[1:] == (config.sampler.num_proposals, 8, 3)
