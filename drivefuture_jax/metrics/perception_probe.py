@@ -21,11 +21,12 @@ Only agents inside the region count (x in [x_min, x_max], |y| <= half_width: wha
 camera BEV and the default raster cover); an absent agent leaves its continuous targets NaN,
 which drops the token from those targets' regressions.
 
-The probe (`probe_targets`): ridge regression from standardised features (the flattened BEV
-tokens) to each target, cross-validated by group (folds = logs: each log's tokens are predicted
-by a model fitted on the other logs, whose ridge strength an inner cross-validation over those
-logs chose), scored by the R^2 of the out-of-fold predictions, 1 - SSE / SST around the target's
-mean, with the 95 % percentile interval of a token bootstrap of those predictions.
+The probe (`probe_targets`): ridge regression from the centred features (the flattened BEV
+tokens, one scale for all) to each target, cross-validated by group (folds = logs: each log's
+tokens are predicted by a model fitted on the other logs, whose ridge strength an inner
+cross-validation over those logs chose), scored by the R^2 of the out-of-fold predictions,
+1 - SSE / SST around the target's mean, with the 95 % percentile interval of a token bootstrap
+of those predictions.
 
 Shapes: N tokens, P features, C centerline vertices, M boxes.
 """
@@ -65,7 +66,7 @@ ON_LANE_M = 0.5
 """A connector whose baseline path stays this close to the centerline is on the ego lane."""
 
 LAMBDAS = tuple(float(v) for v in 10.0 ** np.arange(-3.0, 4.0))
-"""Ridge strengths tried, on the kernel Z Z^T / P of standardised features (mean diagonal 1)."""
+"""Ridge strengths tried, on the kernel Z Z^T of centred features scaled to mean diagonal 1."""
 
 MIN_TOKENS = 8
 """Tokens a target needs (with a value) for its R^2."""
@@ -246,12 +247,15 @@ def frame_state(
 # Ridge regression, cross-validated by group
 
 
-def _standardise(train: np.ndarray, *others: np.ndarray) -> list[np.ndarray]:
-  """Centres and scales columns by the training rows' mean and std (constant columns: 0)."""
+def _centre(train: np.ndarray, *others: np.ndarray) -> list[np.ndarray]:
+  """Subtracts the training rows' mean and divides everything by one scale, the training rows'
+  RMS norm (so K = Z Z^T has mean diagonal 1 and the ridge strengths are relative). One scale
+  for all columns: scaling each by its own std would blow up the features that barely vary in
+  the training logs (BEV tokens have many) into the test logs' noise."""
   mean = train.mean(0)
-  std = train.std(0)
-  std = np.where(std > 1e-12, std, 1.0)
-  return [(x - mean) / std for x in (train, *others)]
+  scale = float(np.sqrt(np.mean(np.sum((train - mean) ** 2, axis=1))))
+  scale = scale if scale > 1e-12 else 1.0
+  return [(x - mean) / scale for x in (train, *others)]
 
 
 def ridge_predictions(
@@ -259,9 +263,9 @@ def ridge_predictions(
 ) -> np.ndarray:
   """Ridge predictions of `x_test` for every ridge strength, fitted on the training rows.
 
-  Kernel form (N_train x N_train, cheap for P >> N): with Z the standardised features and
-  K = Z Z^T / P, the coefficients are alpha = (K + lambda I)^-1 (y - mean y); the intercept, the
-  training mean, is not penalised.
+  Kernel form (N_train x N_train, cheap for P >> N): with Z the centred, scaled features
+  (`_centre`) and K = Z Z^T, the coefficients are alpha = (K + lambda I)^-1 (y - mean y); the
+  intercept, the training mean, is not penalised.
 
   Args:
     x_train: (N, P); y_train: (N,); x_test: (Q, P).
@@ -270,10 +274,9 @@ def ridge_predictions(
   Returns:
     (L, Q) predictions.
   """
-  z_train, z_test = _standardise(np.asarray(x_train, np.float64), np.asarray(x_test, np.float64))
-  p = z_train.shape[1]
-  k = z_train @ z_train.T / p
-  k_test = z_test @ z_train.T / p
+  z_train, z_test = _centre(np.asarray(x_train, np.float64), np.asarray(x_test, np.float64))
+  k = z_train @ z_train.T
+  k_test = z_test @ z_train.T
   w, u = np.linalg.eigh(k)
   w = np.clip(w, 0.0, None)
   mean = float(np.mean(y_train))
@@ -285,8 +288,8 @@ def ridge_predictions(
 
 def _loo_errors(x: np.ndarray, y: np.ndarray, lambdas: Sequence[float]) -> np.ndarray:
   """(L,) leave-one-out squared errors of kernel ridge, in closed form (one training group)."""
-  (z,) = _standardise(np.asarray(x, np.float64))
-  k = z @ z.T / z.shape[1]
+  (z,) = _centre(np.asarray(x, np.float64))
+  k = z @ z.T
   w, u = np.linalg.eigh(k)
   w = np.clip(w, 0.0, None)
   yc = y - y.mean()
@@ -399,8 +402,11 @@ def probe_targets(
     lambdas: ridge strengths to choose from.
 
   Returns:
-    name -> {"r2", "low", "high", "tokens", "logs"} (floats, or None with a "note" where the
-    target has fewer than `MIN_TOKENS` values, values from one log only, or one value).
+    name -> {"r2", "low", "high", "tokens", "logs", "varying_logs"} (floats, or None with a
+    "note" where the target has fewer than `MIN_TOKENS` values, values from one log only, or
+    one value). `varying_logs` counts the logs within which the target varies: a target
+    constant within most logs (a lead car in every frame of a log, or in none) leaves the
+    other logs' fit little to learn from, whatever the features hold.
   """
   x = np.asarray(features, np.float64)
   x = x.reshape(len(x), -1)
@@ -414,7 +420,15 @@ def probe_targets(
       raise ProbeError(f"target {name}: shape {y.shape}, expected ({len(x)},)")
     has = np.isfinite(y)
     logs = int(len(np.unique(groups[has])))
-    row = {"r2": None, "low": None, "high": None, "tokens": int(has.sum()), "logs": logs}
+    varying = int(sum(np.ptp(y[has & (groups == g)]) > 0 for g in np.unique(groups[has])))
+    row = {
+      "r2": None,
+      "low": None,
+      "high": None,
+      "tokens": int(has.sum()),
+      "logs": logs,
+      "varying_logs": varying,
+    }
     if has.sum() < MIN_TOKENS:
       row["note"] = f"{int(has.sum())} tokens with a value (< {MIN_TOKENS})"
     elif logs < 2:
@@ -434,7 +448,7 @@ def probe_lines(result: Mapping[str, Mapping[str, Mapping]]) -> list[str]:
   lines = []
   for frame, rows in result.items():
     for name, row in rows.items():
-      where = f"({row['tokens']} tokens, {row['logs']} logs)"
+      where = f"({row['tokens']} tokens, {row['logs']} logs, varies in {row['varying_logs']})"
       if row["r2"] is None:
         lines.append(f"probe: {frame:<7} {name:<18} R2 -      {where}: {row['note']}")
       else:

@@ -153,7 +153,10 @@ def probe_section(
 def _cell(row: Mapping[str, Any]) -> str:
   if row["r2"] is None:
     return f"- ({row['tokens']}: {row['note']})"
-  return f"{row['r2']:.3f} [{row['low']:.3f}, {row['high']:.3f}] ({row['tokens']})"
+  return (
+    f"{row['r2']:.3f} [{row['low']:.3f}, {row['high']:.3f}] "
+    f"({row['tokens']}; {row['varying_logs']}/{row['logs']})"
+  )
 
 
 def markdown_lines(result: Mapping[str, Any] | None) -> list[str]:
@@ -163,7 +166,8 @@ def markdown_lines(result: Mapping[str, Any] | None) -> list[str]:
   lines = [
     f"Ridge regression from the {result['features']} BEV-token features to each quantity of the "
     f"same frame, cross-validated by log ({result['logs']} logs, {result['tokens']} tokens, "
-    f"{result['tokens_with_future']} with a future frame); R^2 [95 % interval] (tokens).",
+    f"{result['tokens_with_future']} with a future frame); R^2 [95 % interval] (tokens; logs "
+    "within which the quantity varies / logs with a value).",
     "",
     "| quantity | present | future |",
     "|---|---|---|",

@@ -26,7 +26,7 @@ def test_a_linear_target_is_recovered_and_noise_is_not():
   assert lin["r2"] > 0.98 and lin["low"] > 0.95 and lin["high"] <= 1.0
   # noise: about 0 (a little below: each log is predicted by the other logs' mean)
   assert -0.1 < noi["r2"] < 0.05 and -0.3 < noi["low"] and noi["high"] < 0.1
-  assert (lin["tokens"], lin["logs"]) == (120, 6)
+  assert (lin["tokens"], lin["logs"], lin["varying_logs"]) == (120, 6, 6)
   # the interval brackets the point estimate; a constant target and a sparse one are reported
   assert lin["low"] <= lin["r2"] <= lin["high"]
   sparse = np.full(len(x), np.nan)
@@ -34,6 +34,7 @@ def test_a_linear_target_is_recovered_and_noise_is_not():
   out = probe.probe_targets(x, {"flat": np.ones(len(x)), "sparse": sparse}, groups)
   assert out["flat"]["r2"] is None and "constant" in out["flat"]["note"]
   assert out["sparse"]["r2"] is None and out["sparse"]["tokens"] == 5
+  assert out["flat"]["varying_logs"] == 0
 
 
 def test_the_folds_are_the_logs():
@@ -55,11 +56,12 @@ def test_ridge_predictions_match_the_primal_solution():
   y = rng.normal(size=30)
   lam = 0.7
   pred = probe.ridge_predictions(x[:20], y[:20], x[20:], (lam,))[0]
-  mu, sd = x[:20].mean(0), x[:20].std(0)
-  z, zt = (x[:20] - mu) / sd, (x[20:] - mu) / sd
+  mu = x[:20].mean(0)
+  scale = np.sqrt(np.mean(np.sum((x[:20] - mu) ** 2, axis=1)))
+  z, zt = (x[:20] - mu) / scale, (x[20:] - mu) / scale
   p = x.shape[1]
-  # min |y - b - Z beta|^2 + lam p |beta|^2 (the kernel is Z Z^T / p)
-  beta = np.linalg.solve(z.T @ z + lam * p * np.eye(p), z.T @ (y[:20] - y[:20].mean()))
+  # min |y - b - Z beta|^2 + lam |beta|^2, Z centred and scaled to a mean squared row norm of 1
+  beta = np.linalg.solve(z.T @ z + lam * np.eye(p), z.T @ (y[:20] - y[:20].mean()))
   np.testing.assert_allclose(pred, zt @ beta + y[:20].mean(), rtol=1e-8, atol=1e-10)
   assert probe.r2_score(np.array([1.0, 2.0, 3.0]), np.array([1.0, 2.0, 3.0])) == 1.0
   assert math.isnan(probe.r2_score(np.ones(4), np.zeros(4)))
@@ -135,8 +137,14 @@ def test_region_and_lines():
     probe.ProbeRegion(x_min=5.0, x_max=1.0)
   rows = {
     "present": {
-      "lead_gap": {"r2": 0.5, "low": 0.4, "high": 0.6, "tokens": 10, "logs": 2},
-      "light_red": {"r2": None, "note": "constant (0): R^2 undefined", "tokens": 9, "logs": 2},
+      "lead_gap": {"r2": 0.5, "low": 0.4, "high": 0.6, "tokens": 10, "logs": 2, "varying_logs": 2},
+      "light_red": {
+        "r2": None,
+        "note": "constant (0): R^2 undefined",
+        "tokens": 9,
+        "logs": 2,
+        "varying_logs": 0,
+      },
     }
   }
   lines = probe.probe_lines(rows)
