@@ -126,7 +126,7 @@ def get_config() -> ml_collections.ConfigDict:
   data.test_split = "navtest"
   data.num_workers = 8  # grain prefetch processes (0: decode in the training process)
   data.prefetch = 2  # batches per grain worker, and device batches queued ahead
-  # feature cache (`python -m drivefuture_jax.data.cache`); its content hash covers these
+  # feature cache (`python -m drivefuture_jax.runs.cache`); its content hash covers these
   data.cache_dir = ""  # "" = $NAVSIM_EXP_ROOT/training_cache/drivefuture_<settings hash>
   data.cache_workers = 8  # processes building the cache
   data.crop_top_bottom = paper.CROP_TOP_BOTTOM  # TransFuser crops, fractions of the image

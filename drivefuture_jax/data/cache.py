@@ -179,7 +179,7 @@ def load_entry(path: str | os.PathLike) -> dict[str, np.ndarray]:
   except FileNotFoundError:
     raise CacheError(
       f"cache entry {path} does not exist: the cache folder changed after its manifest was "
-      "written; run `python -m drivefuture_jax.data.cache` again to rebuild missing entries"
+      "written; run `python -m drivefuture_jax.runs.cache` again to rebuild missing entries"
     ) from None
   except (OSError, ValueError, EOFError) as e:
     raise CacheError(
@@ -282,7 +282,7 @@ class FeatureCache:
     if not (self.cache_dir / SETTINGS_FILE).is_file():
       raise CacheError(
         f"{self.cache_dir} is not a feature cache (no {SETTINGS_FILE}): build it with "
-        "`python -m drivefuture_jax.data.cache --split NAME --config CONFIG --cache-dir DIR`"
+        "`python -m drivefuture_jax.runs.cache --split NAME --config CONFIG --cache-dir DIR`"
       )
     stored = _read_json(self.cache_dir / SETTINGS_FILE)
     self.settings = FeatureSettings.from_dict(stored["settings"])

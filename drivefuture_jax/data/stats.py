@@ -211,7 +211,7 @@ def stats_from_cache(cache: Any, *, progress: bool = False) -> TrajectoryStats:
     except (OSError, KeyError, ValueError) as e:
       raise NavsimDataError(
         f"feature cache entry {cache.path(token)} has no readable trajectory ({e}): rebuild it "
-        "with `python -m drivefuture_jax.data.cache`"
+        "with `python -m drivefuture_jax.runs.cache`"
       ) from e
   return stats_from_trajectories(np.stack(trajectories), split=str(cache.split or ""))
 

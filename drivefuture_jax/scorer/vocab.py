@@ -173,7 +173,7 @@ def trajectories_from_cache(cache: Any, *, progress: bool = False) -> np.ndarray
     except (OSError, KeyError, ValueError) as e:
       raise VocabularyError(
         f"feature cache entry {cache.path(token)} has no readable trajectory ({e}): rebuild it "
-        "with `python -m drivefuture_jax.data.cache`"
+        "with `python -m drivefuture_jax.runs.cache`"
       ) from e
   if not out:
     raise VocabularyError(f"feature cache {cache.cache_dir} holds no entry with a trajectory")
