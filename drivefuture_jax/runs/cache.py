@@ -22,6 +22,7 @@ from drivefuture_jax.data.cache import CacheError, FeatureCache, build_cache, de
 from drivefuture_jax.data.errors import NavsimDataError
 from drivefuture_jax.data.paths import NavsimPaths
 from drivefuture_jax.data.splits import Split, resolve_split
+from drivefuture_jax.metrics.pdm.split_caches import default_workers
 from drivefuture_jax.runs import build
 from drivefuture_jax.runs.configs import load_config, split_overrides
 
@@ -54,18 +55,22 @@ def open_feature_cache(
   except CacheError:
     pass
   if jax.process_index() == 0:
+    workers = cache_workers(config)
     print(
       f"feature cache of split {split.name!r} not found in {cache_dir}: building it now "
-      f"({config.data.cache_workers} workers)",
+      f"({workers} workers)",
       flush=True,
     )
-    report = build_cache(
-      split, settings, cache_dir, config.data.cache_workers, paths=paths, progress=progress
-    )
+    report = build_cache(split, settings, cache_dir, workers, paths=paths, progress=progress)
     print(report.summary(), flush=True)
   if jax.process_count() > 1:
     multihost_utils.sync_global_devices("feature cache built")
   return FeatureCache(cache_dir, split=split.name, settings=settings)
+
+
+def cache_workers(config) -> int:
+  """`data.cache_workers`, no more than the CPUs this process may use (0: build in-process)."""
+  return min(int(config.data.cache_workers), default_workers())
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -78,14 +83,19 @@ def main(argv: Sequence[str] | None = None) -> int:
   parser.add_argument("--split", required=True, help="split name or split YAML path")
   parser.add_argument("--config", required=True, help="config file, e.g. configs/demo.py")
   parser.add_argument("--cache-dir", default=None, help="default: config data.cache_dir")
-  parser.add_argument("--workers", type=int, default=None, help="default: data.cache_workers")
+  parser.add_argument(
+    "--workers",
+    type=int,
+    default=None,
+    help="default: data.cache_workers, at most the CPUs this process may use",
+  )
   parser.add_argument("--no-progress", action="store_true", help="no progress bar")
   args, rest = parser.parse_known_args(argv)
   overrides, unknown = split_overrides(rest)
   if unknown:
     parser.error(f"unknown arguments {' '.join(unknown)} (overrides are --config.a.b=value)")
   config = load_config(args.config, overrides)
-  workers = args.workers if args.workers is not None else int(config.data.cache_workers)
+  workers = args.workers if args.workers is not None else cache_workers(config)
   try:
     paths = NavsimPaths.from_env()
     cache_dir = args.cache_dir or cache_dir_of(config, paths)

@@ -47,3 +47,13 @@ def test_open_feature_cache_builds_a_missing_split_once(world, tmp_path, capsys)
   assert len(cache) == 7 and "building it now" in capsys.readouterr().out
   again = open_feature_cache(config, SPLIT, paths=paths, progress=False)
   assert len(again) == 7 and "building" not in capsys.readouterr().out
+
+
+def test_cache_workers_are_capped_by_the_usable_cpus(monkeypatch):
+  from drivefuture_jax.runs import cache as runs_cache
+
+  monkeypatch.setattr(runs_cache, "default_workers", lambda: 2)
+  assert runs_cache.cache_workers(load_config("configs/navtrain.py")) == 2  # 8 asked for
+  assert runs_cache.cache_workers(load_config("configs/demo.py:tiny")) == 0  # in-process
+  monkeypatch.setattr(runs_cache, "default_workers", lambda: 16)
+  assert runs_cache.cache_workers(load_config("configs/navtrain.py")) == 8
