@@ -5,8 +5,9 @@ NUPLAN_MAPS_ROOT (`out/maps`) and split files (`out/splits`); the command line i
 `python -m drivefuture_jax.data.synthetic --out DIR --logs N --seed S`. Modules: `world` (road
 network, signals, map layers), `traffic` (road users and the ego driver), `render` (cameras),
 `lidar` (merged point clouds, `.pcd`), `writers` (GPKG, pickles, YAML), `scenarios` (staged
-families of events that reward foresight, `--scenarios`, and their per-token labels) and
-`generator` (the whole pipeline).
+families of events that reward foresight, `--scenarios`, and their per-token labels),
+`violations` (families in which the recorded human breaks a rule of the PDM score,
+`--scenarios human_violations`) and `generator` (the whole pipeline).
 """
 
 from drivefuture_jax.data.synthetic.generator import (

@@ -2,8 +2,9 @@
 
 Writes DIR/openscene (OPENSCENE_DATA_ROOT), DIR/maps (NUPLAN_MAPS_ROOT) and DIR/splits, then
 prints a summary with the frames per second and the environment variables to export.
-`--scenarios lead_brake,cut_in,...` (or `all`) stages scenario families, each split's logs taking
-them in turn, and writes DIR/openscene/scenario_labels.json (token -> family).
+`--scenarios lead_brake,cut_in,...` (or `all`, or `human_violations` for the logs in which the
+human breaks a rule) stages scenario families, each split's logs taking them in turn, and writes
+DIR/openscene/scenario_labels.json (token -> family).
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ import sys
 from pathlib import Path
 
 from drivefuture_jax.data.synthetic.generator import generate
-from drivefuture_jax.data.synthetic.scenarios import FAMILIES, NAMES, parse_scenarios
+from drivefuture_jax.data.synthetic.scenarios import FAMILIES, NAMES, VIOLATIONS, parse_scenarios
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -52,6 +53,9 @@ def main(argv: list[str] | None = None) -> int:
   p.add_argument("--image-size", type=_size, default=(480, 270), help="WIDTHxHEIGHT")
   p.add_argument("--frames-per-log", type=int, default=40, help="2 Hz frames per log")
   p.add_argument("--hard-logs", type=int, default=None, help="default max(1, logs // 4)")
+  p.add_argument(
+    "--test-logs", type=int, default=None, help="test logs among --logs (default a quarter)"
+  )
   p.add_argument("--two-stage-groups", type=int, default=3, help="stage-1 scenes per hard log")
   p.add_argument("--two-stage-pairs", type=int, default=3, help="stage-2 pairs per stage-1 scene")
   p.add_argument("--workers", type=int, default=1, help="processes writing logs in parallel")
@@ -59,8 +63,8 @@ def main(argv: list[str] | None = None) -> int:
     "--scenarios",
     type=_scenarios,
     default=None,
-    help=f"scenario families ({', '.join(NAMES)}; all = {','.join(FAMILIES)}); default: the "
-    "plain world",
+    help=f"scenario families ({', '.join(NAMES)}; all = {','.join(FAMILIES)}; human_violations "
+    f"= {','.join(VIOLATIONS)}); default: the plain world",
   )
   a = p.parse_args(argv)
   try:
@@ -75,6 +79,7 @@ def main(argv: list[str] | None = None) -> int:
       pairs_per_group=a.two_stage_pairs,
       workers=a.workers,
       scenarios=a.scenarios,
+      num_test_logs=a.test_logs,
     )
   except ValueError as e:
     print(f"error: {e}", file=sys.stderr)

@@ -44,7 +44,7 @@ import shapely
 
 from drivefuture_jax.data.synthetic import geometry as geo
 from drivefuture_jax.data.synthetic import scenarios as scn
-from drivefuture_jax.data.synthetic import traffic, writers
+from drivefuture_jax.data.synthetic import traffic, violations, writers
 from drivefuture_jax.data.synthetic.lidar import LidarScanner, encode_pcd
 from drivefuture_jax.data.synthetic.render import Renderer, encode_jpeg
 from drivefuture_jax.data.synthetic.world import LOCATIONS, World, build_world
@@ -87,19 +87,23 @@ class LogResult:
   scenario: dict | None = None  # the family, its event and labelled tokens (with scenarios)
 
 
-def plan_logs(num_logs: int, num_hard_logs: int) -> list[LogPlan]:
+def plan_logs(num_logs: int, num_hard_logs: int, num_test_logs: int | None = None) -> list[LogPlan]:
   """Assigns logs to splits and locations.
 
   Args:
     num_logs: train + test logs; a quarter (at least one when num_logs >= 2) is test.
     num_hard_logs: additional logs with dense, eventful traffic for the two-stage hard split.
+    num_test_logs: how many of `num_logs` are test logs instead (up to all of them).
 
   Returns:
     One plan per log, locations round-robin over NAVSIM's four.
   """
   if num_logs < 1 or num_hard_logs < 0:
     raise ValueError(f"--logs must be >= 1 and --hard-logs >= 0, got {num_logs}, {num_hard_logs}")
+  if num_test_logs is not None and not 0 <= num_test_logs <= num_logs:
+    raise ValueError(f"--test-logs must be in 0..--logs ({num_logs}), got {num_test_logs}")
   n_test = max(1, round(num_logs / 4)) if num_logs >= 2 else 0
+  n_test = n_test if num_test_logs is None else num_test_logs
   plans = []
   for i in range(num_logs + num_hard_logs):
     split = TRAIN if i < num_logs - n_test else (TEST if i < num_logs else HARD)
@@ -527,8 +531,11 @@ def write_log(
     )
     images += n_img
   if label is not None:
-    lo, hi = label.pop("frames")
-    label = {"data_split": plan.data_split, **label, "tokens": tokens[lo:hi]}
+    ks = label.pop("token_frames", None)
+    if ks is None:
+      lo, hi = label.pop("frames")
+      ks = range(lo, hi)
+    label = {"data_split": plan.data_split, **label, "tokens": [tokens[k] for k in ks]}
   return LogResult(
     log_name,
     plan.data_split,
@@ -550,11 +557,29 @@ def _staged_trace(world, seed, plan, family, config, num_frames, wobble) -> tupl
   reason = ""
   for attempt in range(scn.TRIES):
     rng = np.random.default_rng([seed, plan.index, 4, scn.family_index(family), attempt])
-    event = scn.stage(family, world, rng, num_frames)
+    try:
+      event = scn.stage(family, world, rng, num_frames)
+    except ValueError as e:  # no draw of this attempt fitted: the next attempt draws anew
+      reason = str(e)
+      continue
     trace = traffic.simulate(
       world, rng, config, num_frames, event.time_offset_s, wobble, event.staging
     )
     reason = scn.check(event, trace, world)
+    if reason is None and family in scn.VIOLATIONS:
+      hits = event.info.pop("violation_frames")
+      label = {
+        "family": family,
+        "rule": violations.RULES[family],
+        "event_frame": hits[0],
+        "event_time_s": hits[0] * scn.FRAME_S,
+        "violation_frames": hits,
+        "tracks": [*trace.staged_tracks, *trace.staged_statics],
+        "tries": attempt + 1,
+        "location": plan.location,
+        **event.info,  # token_frames: the tokens whose 4 s future holds a violation
+      }
+      return trace, event, label
     if reason is None:
       frames = scn.labelled_frames(event.event_frame, num_frames)
       label = {
@@ -621,6 +646,7 @@ def generate(
   pairs_per_group: int = 3,
   workers: int = 1,
   scenarios: tuple | None = None,
+  num_test_logs: int | None = None,
 ) -> dict:
   """Writes the whole synthetic world under `out`.
 
@@ -637,6 +663,7 @@ def generate(
     workers: processes writing logs in parallel.
     scenarios: families to stage (`scenarios.parse_scenarios`), each split's logs taking them in
       turn, and `openscene/scenario_labels.json` written; None: the plain world.
+    num_test_logs: test logs among `num_logs` (default a quarter, at least one).
 
   Returns:
     Summary: counts, seconds, frames per second, paths (and logs per family with scenarios).
@@ -651,7 +678,7 @@ def generate(
     if (out / sub).exists():
       shutil.rmtree(out / sub)
   hard = max(1, num_logs // 4) if num_hard_logs is None else num_hard_logs
-  plans = plan_logs(num_logs, hard)
+  plans = plan_logs(num_logs, hard, num_test_logs)
   if scenarios:
     assigned = assign_scenarios(plans, tuple(scenarios), seed)
   else:

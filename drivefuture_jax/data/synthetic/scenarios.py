@@ -13,6 +13,11 @@ does not show it yet; a planner that only reacts to what it sees gets them wrong
   the merge first; the ego has to yield.
 - `default`: today's random world, unchanged.
 
+`human_violations` (see `violations`) is six more families, off unless asked for, in which the
+recorded human breaks one rule of the PDM score (runs a red light, passes through the oncoming
+lane, clips the road edge, tailgates, scrapes a parked car, wanders out of its lane), so that
+NAVSIM's human filter has something to filter.
+
 The labelled tokens of a log are the 6 frames before the event (fewer in short logs): each has
 the event and at least 1 s of the ego's response in its 4 s future.
 
@@ -36,12 +41,14 @@ import shapely
 
 from drivefuture_jax.data.errors import NavsimDataError
 from drivefuture_jax.data.synthetic import geometry as geo
-from drivefuture_jax.data.synthetic import traffic
+from drivefuture_jax.data.synthetic import traffic, violations
+from drivefuture_jax.data.synthetic.violations import VIOLATIONS
 from drivefuture_jax.data.synthetic.world import GREEN, RED, YELLOW, World
 
 DEFAULT = "default"
 FAMILIES = ("lead_brake", "cut_in", "ped_stepout", "red_on_approach", "merge_gap")
-NAMES = (DEFAULT, *FAMILIES)
+NAMES = (DEFAULT, *FAMILIES, *VIOLATIONS)  # appended: a family's index seeds its streams
+ALIASES = {"all": FAMILIES, violations.GROUP: VIOLATIONS}
 LABELS_FILE = "scenario_labels.json"
 LABELS_FORMAT = "drivefuture_jax/scenario_labels/v1"
 FUTURE_FRAMES = 8  # NAVSIM's 4 s trajectory horizon at 2 Hz
@@ -58,10 +65,12 @@ class ScenarioLabelError(NavsimDataError):
 
 
 def parse_scenarios(text: str | None) -> tuple[str, ...] | None:
-  """Parses `--scenarios`: comma-separated family names, `all` for every foresight family.
+  """Parses `--scenarios`: comma-separated family names, `all` for every foresight family,
+  `human_violations` for every family in which the human breaks a rule.
 
   Args:
-    text: e.g. "lead_brake,cut_in", "all" or "all,default"; None or "" for the default world.
+    text: e.g. "lead_brake,cut_in", "all", "all,default" or "human_violations,all"; None or ""
+      for the default world.
 
   Returns:
     The families in order without repeats, or None for today's default world.
@@ -73,12 +82,13 @@ def parse_scenarios(text: str | None) -> tuple[str, ...] | None:
     return None
   names: list[str] = []
   for item in (s.strip() for s in text.split(",") if s.strip()):
-    expanded = FAMILIES if item == "all" else (item,)
+    expanded = ALIASES.get(item, (item,))
     for name in expanded:
       if name not in NAMES:
         raise ValueError(
           f"unknown scenario family {name!r} in --scenarios {text!r}; valid: "
-          f"{', '.join(NAMES)}, or all (= {','.join(FAMILIES)})"
+          f"{', '.join(NAMES)}, or all (= {','.join(FAMILIES)}), or {violations.GROUP} "
+          f"(= {','.join(VIOLATIONS)})"
         )
       if name not in names:
         names.append(name)
@@ -420,6 +430,8 @@ _STAGERS = {
 
 def can_stage(family: str, world: World) -> bool:
   """Whether the world has a place for the family (a merge, two-lane roads, lights)."""
+  if family in VIOLATIONS:
+    return violations.can_stage(family, world)
   if family == "merge_gap":
     return bool(merge_sites(world))
   if family == "cut_in":
@@ -433,13 +445,14 @@ def stage(family: str, world: World, rng: np.random.Generator, num_frames: int) 
   """Draws one staging of a family in a world.
 
   Args:
-    family: one of FAMILIES.
+    family: one of FAMILIES or VIOLATIONS.
     world: the road network.
     rng: the family's random stream for this log and try.
     num_frames: frames of the log.
 
   Returns:
-    The staged event.
+    The staged event (for a violation family, `event_frame` is when the first violation is
+    planned; `check` finds when it happens).
 
   Raises:
     ValueError: the world has no place for the family (`can_stage` is False) or no draw fitted.
@@ -447,7 +460,10 @@ def stage(family: str, world: World, rng: np.random.Generator, num_frames: int) 
   lo, hi = event_frame_range(num_frames)
   for _ in range(50):  # sites are drawn until one fits (short lanes do not)
     event_frame = int(rng.integers(lo, hi + 1))
-    made = _STAGERS[family](world, rng, event_frame * FRAME_S)
+    if family in VIOLATIONS:
+      made = violations.stage(family, world, rng, event_frame * FRAME_S, num_frames)
+    else:
+      made = _STAGERS[family](world, rng, event_frame * FRAME_S)
     if made is not None:
       staging, info = made
       offset = info.pop("time_offset_s", None)
@@ -499,8 +515,11 @@ def check(event: StagedEvent, trace: traffic.Trace, world: World) -> str | None:
     world: the road network it was simulated in.
 
   Returns:
-    None if the event happened as staged, else what went wrong.
+    None if the event happened as staged, else what went wrong. For a violation family
+    (`violations.check`) the frames it happens at are put into `event.info`.
   """
+  if event.family in VIOLATIONS:
+    return violations.check(event.family, trace, world, event.info)
   frames, e = trace.frames, event.event_frame
   window = range(e, min(len(frames), e + FUTURE_FRAMES + 1))
   for k, f in enumerate(frames):
@@ -632,6 +651,7 @@ def read_labels(root: str | Path, *, required: bool = True) -> ScenarioLabels | 
 
 
 __all__ = [
+  "ALIASES",
   "DEFAULT",
   "FAMILIES",
   "LABELS_FILE",
@@ -639,6 +659,7 @@ __all__ = [
   "ScenarioLabelError",
   "ScenarioLabels",
   "StagedEvent",
+  "VIOLATIONS",
   "can_stage",
   "check",
   "ego_decelerations",

@@ -14,8 +14,12 @@ pose, never the traffic.
 
 A `Staging` (built by `scenarios`) places the ego and scripted actors for one event: vehicles that
 hold still during the warm-up, brake, change lanes into the ego's lane or speed up at a set time,
-a pedestrian who steps across the road (vehicles yield to it) and extra static objects. Without a
-staging nothing of this runs and the simulation draws exactly the random numbers it always did.
+a pedestrian who steps across the road (vehicles yield to it) and extra static objects. It can
+also make the ego drive as a careless human does (`scenarios`' human_violations): run red lights,
+follow with a short headway and late braking, and leave its lane centre by scripted lateral
+offsets (`EgoSwerve`: into the oncoming lane, over the road edge, towards the lane line) that move
+the logged pose the way the wobble does. Without a staging nothing of this runs and the
+simulation draws exactly the random numbers it always did.
 """
 
 from __future__ import annotations
@@ -126,18 +130,26 @@ class EgoWobble:
       float(-np.sum(a * k * k * np.sin(arg))),
     )
 
-  def shift(self, pose: tuple, kappa: float, s: float) -> tuple:
+  def shift(self, pose: tuple, kappa: float, s: float, extra: tuple | None = None) -> tuple:
     """The lane-centre pose `pose` (curvature `kappa`) moved onto the offset path.
 
     With the centre c(s), its unit tangent t and left normal n, the path c + d n has the tangent
     t (1 - kappa d) + n d': the heading turns by atan2(d', 1 - kappa d), the speed scales by
     |that tangent| and the curvature is kappa + d'' to first order in d.
 
+    Args:
+      pose: (x, y, yaw) on the lane centre.
+      kappa: the centre's curvature there.
+      s: distance driven.
+      extra: (d, d', d'') added to the wobble's offset (`EgoSwerve`s), or None.
+
     Returns:
       ((x, y, yaw), speed factor, curvature).
     """
     x, y, yaw = pose
     d, d1, d2 = self.offset(s)
+    if extra is not None:
+      d, d1, d2 = d + extra[0], d1 + extra[1], d2 + extra[2]
     along = 1.0 - kappa * d
     moved = (
       float(x - np.sin(yaw) * d),
@@ -145,6 +157,60 @@ class EgoWobble:
       float(principal_value(yaw + np.arctan2(d1, along))),
     )
     return moved, float(np.hypot(along, d1)), kappa + d2
+
+
+@dataclasses.dataclass(frozen=True)
+class EgoSwerve:
+  """A scripted lateral offset of the logged ego from its lane centre, over distance driven.
+
+  The offset rises from 0 to `offset` over `ramp_in` metres from `start` (a quintic smoothstep:
+  its slope and curvature are continuous), holds for `hold` metres and falls back over
+  `ramp_out` metres; positive to the left. Like the wobble it moves only the logged pose.
+
+  Attributes:
+    start: distance driven (odometer, 0 at the first frame) where it begins.
+    ramp_in: metres over which the offset builds up.
+    hold: metres at the full offset.
+    ramp_out: metres over which it goes back to 0.
+    offset: metres, left positive.
+  """
+
+  start: float
+  ramp_in: float
+  hold: float
+  ramp_out: float
+  offset: float
+
+  @property
+  def end(self) -> float:
+    """Distance driven where the offset is back to 0."""
+    return self.start + self.ramp_in + self.hold + self.ramp_out
+
+  def at(self, s: float) -> tuple[float, float, float]:
+    """(offset, d offset / ds, d^2 offset / ds^2) at distance driven `s`."""
+    hold_from = self.start + self.ramp_in
+    fall_from = hold_from + self.hold
+    if s <= self.start or s >= self.end:
+      return 0.0, 0.0, 0.0
+    if hold_from <= s <= fall_from:
+      return self.offset, 0.0, 0.0
+    if s < hold_from:
+      length, u, sign = self.ramp_in, (s - self.start) / self.ramp_in, 1.0
+    else:
+      length, u, sign = self.ramp_out, 1.0 - (s - fall_from) / self.ramp_out, -1.0
+    d = self.offset * u**3 * (10.0 - 15.0 * u + 6.0 * u * u)
+    d1 = sign * self.offset / length * 30.0 * u * u * (1.0 - u) ** 2
+    d2 = self.offset / (length * length) * 60.0 * u * (1.0 - u) * (1.0 - 2.0 * u)
+    return float(d), float(d1), float(d2)
+
+
+def swerve_offset(swerves: tuple, s: float) -> tuple[float, float, float]:
+  """Sum of `EgoSwerve.at` over a staging's swerves."""
+  d = d1 = d2 = 0.0
+  for sw in swerves:
+    a, b, c = sw.at(s)
+    d, d1, d2 = d + a, d1 + b, d2 + c
+  return d, d1, d2
 
 
 @dataclasses.dataclass(frozen=True)
@@ -162,6 +228,10 @@ class StagedVehicle:
       `target route[0]` (a lane beside the one it is on, `lateral offset` metres to the left of
       it) at the same fraction of the lane and drifts over onto its centre within `duration`.
     boost: (t0, speed factor, maximum acceleration) or (): from t0 it wants to go faster.
+    runs_lights: drives through red and yellow lights (a careless ego).
+    follow: (a_max, b, headway, min_gap) of its IDM instead of the defaults (a tailgating ego
+      brakes late and keeps a short gap), or ().
+    swerves: `EgoSwerve`s of the logged ego (ego only).
   """
 
   route: tuple
@@ -172,6 +242,9 @@ class StagedVehicle:
   brakes: tuple = ()
   lane_change: tuple = ()
   boost: tuple = ()
+  runs_lights: bool = False
+  follow: tuple = ()
+  swerves: tuple = ()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -250,6 +323,7 @@ class _Vehicle:
   boost: tuple = ()  # (t0, speed factor, maximum acceleration), absolute time
   lateral: float = 0.0  # offset from the lane centre during a lane change (left positive)
   lateral_rate: float = 0.0  # its time derivative
+  runs_lights: bool = False  # a careless staged ego ignores the lights
 
 
 @dataclasses.dataclass
@@ -287,6 +361,7 @@ class FrameState:
     tracks: (N,) track tokens.
     lights: (K, 2) int (connector fid, state GREEN/YELLOW/RED) of every signalised connector.
     command: one-hot (4,) driving command (left, forward, right, unknown).
+    ego_odometer: metres the ego has driven (since the first frame for a staged ego).
   """
 
   time_s: float
@@ -301,6 +376,7 @@ class FrameState:
   tracks: np.ndarray
   lights: np.ndarray
   command: np.ndarray
+  ego_odometer: float = 0.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -312,16 +388,31 @@ class Trace:
     route_roadblocks: lane group / lane group connector fids along the ego route, in order.
     ego_route: element fids of the ego route.
     staged_tracks: track tokens of a staging's actors, then of its pedestrians (in its order).
+    staged_statics: track tokens of a staging's static objects (in its order).
   """
 
   frames: list
   route_roadblocks: list
   ego_route: list
   staged_tracks: tuple = ()
+  staged_statics: tuple = ()
 
 
 def _token(rng: np.random.Generator) -> str:
   return rng.bytes(8).hex()
+
+
+_CURVE_SPEEDS: dict = {}  # id(world) -> (world, {fid: speed}); a world's curves never change
+
+
+def _curve_speeds(world: World) -> dict:
+  """{fid: the speed at which the element's sharpest curve has LATERAL_ACCEL}, per world."""
+  if id(world) not in _CURVE_SPEEDS:
+    speeds = {
+      f: Simulation._element_curve_speed(e.centerline, e.cum) for f, e in world.elements.items()
+    }
+    _CURVE_SPEEDS[id(world)] = (world, speeds)
+  return _CURVE_SPEEDS[id(world)][1]
 
 
 class Simulation:
@@ -354,9 +445,7 @@ class Simulation:
     self.t = time_offset_s - config.warmup_s
     self.t_first = time_offset_s
     self.duration = duration_s
-    self._curve_speed = {
-      f: self._element_curve_speed(e.centerline, e.cum) for f, e in world.elements.items()
-    }
+    self._curve_speed = _curve_speeds(world)
     self._siblings = {}
     for f, e in world.elements.items():
       if e.is_connector:
@@ -371,6 +460,8 @@ class Simulation:
     self._stepout_lanes: dict = {}  # lane fid -> [(s, u of the lane centre, pedestrian)]
     self._scripted: list[_Vehicle] = []
     self.staged_tracks: tuple = ()
+    self.staged_statics: tuple = ()  # track tokens of a staging's static objects
+    self.swerves: tuple = ()  # the staged ego's EgoSwerves
     self._spawn()
     if staging is not None:
       self._stage(staging)
@@ -565,7 +656,10 @@ class Simulation:
         hold_until=t_first,
       )
       if is_ego:
-        v.a_max, v.b, v.headway, v.min_gap = 1.4, 2.2, 1.5, 3.0
+        v.a_max, v.b, v.headway, v.min_gap = spec.follow or (1.4, 2.2, 1.5, 3.0)
+      elif spec.follow:
+        v.a_max, v.b, v.headway, v.min_gap = spec.follow
+      v.runs_lights = spec.runs_lights
       if spec.lane_change:
         t0, duration, target, offset = spec.lane_change
         v.lane_change = (t_first + t0, t_first + t0 + duration, tuple(target), offset)
@@ -601,8 +695,11 @@ class Simulation:
       tracks.append(p.track)
       for lf, (s, u) in spec.lanes.items():
         self._stepout_lanes.setdefault(lf, []).append((s, u, p))
-    self.statics += [(_token(rng), *obj) for obj in staging.statics]
+    staged_statics = [(_token(rng), *obj) for obj in staging.statics]
+    self.statics += staged_statics
     self.staged_tracks = tuple(tracks)
+    self.staged_statics = tuple(s[0] for s in staged_statics)
+    self.swerves = tuple(staging.ego.swerves)
 
   def _run_scripts(self) -> None:
     """Lane changes and speed-ups of staged vehicles at their times."""
@@ -678,7 +775,7 @@ class Simulation:
             d = base + other.s * e.length / w.elements[sib].length
             if d > 0.0:
               obstacles.append((d + other.rear - v.front, other.v))
-      if e.has_light and j > v.idx and fid not in v.committed:
+      if e.has_light and j > v.idx and fid not in v.committed and not v.runs_lights:
         state = w.light_state(fid, self.t)
         if state != GREEN:
           gap = base - v.front - 0.5
@@ -842,7 +939,11 @@ class Simulation:
     e = self.world.elements[ego.route[ego.idx]]
     kappa = geo.curvature_at(e.centerline, e.cum, ego.s)
     stretch = 1.0
-    if self.wobble is not None:
+    if self.swerves:
+      wobble = self.wobble or EgoWobble(0.0, (), (), ())
+      extra = swerve_offset(self.swerves, ego.odometer)
+      pose, stretch, kappa = wobble.shift(pose, kappa, ego.odometer, extra)
+    elif self.wobble is not None:
       pose, stretch, kappa = self.wobble.shift(pose, kappa, ego.odometer)
     ego_speed = ego.v * stretch
     lights = np.array(
@@ -862,6 +963,7 @@ class Simulation:
       tracks=np.array(tracks),
       lights=lights,
       command=self._ego_command(),
+      ego_odometer=float(ego.odometer),
     )
 
 
@@ -916,6 +1018,7 @@ def simulate(
     route_roadblocks=roadblocks,
     ego_route=list(route),
     staged_tracks=sim.staged_tracks,
+    staged_statics=sim.staged_statics,
   )
 
 
@@ -925,6 +1028,7 @@ __all__ = [
   "NORMAL",
   "RED",
   "YELLOW",
+  "EgoSwerve",
   "EgoWobble",
   "FrameState",
   "StagedPedestrian",
@@ -932,6 +1036,7 @@ __all__ = [
   "Staging",
   "Trace",
   "simulate",
+  "swerve_offset",
 ]
 
 

@@ -174,9 +174,9 @@ def test_malformed_or_missing_labels_name_the_file(tmp_path):
   scenarios.write_labels(tmp_path, ("lead_brake",), {}, {"ab": "lead_brake"})
   assert scenarios.read_labels(tmp_path).tokens == {"ab": "lead_brake"}
   body = json.loads(path.read_text())
-  body["tokens"]["ab"] = "tailgate"
+  body["tokens"]["ab"] = "speeding"
   path.write_text(json.dumps(body))
-  with pytest.raises(scenarios.ScenarioLabelError, match="token ab has unknown family 'tailgate'"):
+  with pytest.raises(scenarios.ScenarioLabelError, match="token ab has unknown family 'speeding'"):
     scenarios.read_labels(tmp_path)
 
 
