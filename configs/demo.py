@@ -56,11 +56,11 @@ def get_config(variant: str | None = None) -> ml_collections.ConfigDict:
   c.data.num_workers = 0
   c.data.cache_workers = 2
   c.data.bev_pixel_size = 1.0  # 32 x 64 cells cover the same 32 m x 64 m as navtrain
-  # bev_raster: 1 m cells over navtrain's 48 m x 32 m (0.6x the 0.5 m raster's step time here; a
-  # pedestrian still marks its cell)
-  c.data.raster_size = (48, 32)
+  # bev_raster: 1 m cells over navtrain's 48 m x 64 m (a 0.5 m raster's step takes 1.7x as long
+  # here; a pedestrian still marks its cell)
+  c.data.raster_size = (48, 64)
   c.data.raster_pixel_size = 1.0
-  c.model.raster_anchor_grid = (12, 8)
+  c.model.raster_anchor_grid = (12, 16)
   if variant == "tiny":
     _tiny(c)
   return c
@@ -80,9 +80,9 @@ def _tiny(c: ml_collections.ConfigDict) -> None:
   m.bev_size = (8, 16)
   m.wm_queries = 4
   c.data.bev_pixel_size = 4.0
-  c.data.raster_size = (24, 16)  # bev_raster: 2 m cells, the same 48 m x 32 m
+  c.data.raster_size = (24, 32)  # bev_raster: 2 m cells, the same 48 m x 64 m
   c.data.raster_pixel_size = 2.0
-  c.model.raster_anchor_grid = (6, 4)
+  c.model.raster_anchor_grid = (6, 8)
   c.data.cache_workers = 0
   c.sampler.num_proposals = 6
   c.sampler.num_steps = 10

@@ -19,7 +19,7 @@ def get_config() -> ml_collections.ConfigDict:
   # truth BEV rasters of data.raster_* through a conv stem into the same BEV tokens; the camera
   # fields image_size, num_frames, num_views, anchor_grid and backbone do not apply to it)
   m.perception = "camera"
-  m.raster_anchor_grid = (24, 16)  # bev_raster: stem features pooled to this grid
+  m.raster_anchor_grid = (24, 32)  # bev_raster: stem features pooled to this grid
   m.backbone = paper.BACKBONE  # vovnet99 (V2-99) | resnet34 | tiny
   m.backbone_width = 32  # only for the tiny CNN
   m.backbone_norm = "frozen_bn"  # frozen_bn (affine Params) | group_norm
@@ -133,7 +133,8 @@ def get_config() -> ml_collections.ConfigDict:
   data.crop_sides = paper.CROP_SIDES  # side cameras (L0, R0, L2, R2) only
   data.bev_pixel_size = paper.BEV_PIXEL_SIZE  # metres per BEV label cell (model.bev_size cells)
   # bev_raster perception: raster cells (rows along x), metres per cell, x of the first row
-  data.raster_size = (96, 64)  # 48 m x 32 m: 8 m behind to 40 m ahead, 16 m to each side
+  # 48 m x 64 m: 8 m behind to 40 m ahead, 32 m to each side (all the BEV labels' area)
+  data.raster_size = (96, 128)
   data.raster_pixel_size = 0.5
   data.raster_x_min = -8.0
   data.num_agents = 30  # nearest vehicle boxes kept for agent heads

@@ -173,7 +173,7 @@ class FeatureSettings:
   allow_missing_history: bool = False
   fast_jpeg_decode: bool = True
   perception: str = "camera"
-  raster_size: tuple[int, int] = (96, 64)
+  raster_size: tuple[int, int] = (96, 128)
   raster_pixel_size: float = 0.5
   raster_x_min: float = -8.0
 

@@ -400,7 +400,7 @@ def test_raster_settings_and_camera_hash():
     F.FeatureSettings(raster_size=(0, 4))
   config = load_config(ROOT / "configs" / "demo.py", ["model.perception=bev_raster"])
   s = build.feature_settings(config)
-  assert s.perception == "bev_raster" and s.raster_size == (48, 32) and s.raster_pixel_size == 1.0
+  assert s.perception == "bev_raster" and s.raster_size == (48, 64) and s.raster_pixel_size == 1.0
 
 
 # ---------------------------------------------------------------------------------------------

@@ -184,7 +184,7 @@ def test_bev_raster_perception_trains_and_samples():
       jnp.shape, camera_params[part]
     ), part
   batch = random_batch(config, 2)
-  assert batch.images.shape == (2, 1, 1, 24, 16, 10)
+  assert batch.images.shape == (2, 1, 1, 24, 32, 10)
   z_t, logits = model.encode(batch.images, batch.status)
   n_bev = int(np.prod(config.model.bev_grid))
   assert z_t.shape == (2, n_bev + 1, config.model.d_model)

@@ -23,7 +23,7 @@ def test_model_kwargs_name_every_constructor_argument():
   assert kwargs["perception"] == "camera" and kwargs["num_frames"] == 2
   raster = build.model_kwargs(tiny_config(["model.perception='bev_raster'"]))
   assert raster["perception"] == "bev_raster" and raster["raster_channels"] == 10
-  assert (raster["num_frames"], raster["num_views"], raster["anchor_grid"]) == (1, 1, (6, 4))
+  assert (raster["num_frames"], raster["num_views"], raster["anchor_grid"]) == (1, 1, (6, 8))
   with pytest.raises(ValueError, match="model.dtype"):
     build.model_kwargs(tiny_config(["model.dtype='float16'"]))
 
