@@ -15,8 +15,16 @@ on and off), v1.1 and two-stage with reactive traffic. `official` imports only N
 dependencies; NAVSIM itself is never part of this project: install it yourself from its public
 repositories (autonomousvision/navsim with motional/nuplan-devkit) and point the flags at it.
 
-`--keep-fixtures DIR` copies the worlds without sensor blobs, the trajectory sets and the official
-CSVs into DIR: tests/metrics/pdm/test_navsim_fixtures.py holds our scorer to them without NAVSIM.
+`--scenarios human_violations,all` stages scenario families in the worlds (the generator's
+`--scenarios`; `--test-logs`, `--hard-logs` and `--frames-per-log` size them): in the
+`human_violations` logs the recorded human breaks a rule, so that the human filter changes
+something. The report says per sub-metric on how many tokens (and (token, set) pairs) the filter
+changed a value, filter on against off, in NAVSIM's outputs and in ours: a table of 100 % is only
+as good as the paths it went through.
+
+`--keep-fixtures DIR` copies the worlds without sensor blobs (only the logs of the compared
+splits and the maps they use), the trajectory sets and the official CSVs into DIR:
+tests/metrics/pdm/test_navsim_fixtures.py holds our scorer to them without NAVSIM.
 
 Equal means: every sub-score equal (within 1e-6 for EP, scores and EC), NaN equal to NaN.
 
@@ -44,6 +52,21 @@ CONFIGS = (
   ("v2_filter_off", "v2", "synthetic_test", "off", "log_replay"),
   ("v1", "v1", "synthetic_test", "off", "log_replay"),
   ("two_stage", "v2", "synthetic_hard_two_stage", "on", "reactive"),
+  ("two_stage_filter_off", "v2", "synthetic_hard_two_stage", "off", "reactive"),
+)
+# (filter on, filter off): the pairs whose difference is the human filter's doing.
+FILTER_PAIRS = (("v2_filter_on", "v2_filter_off"), ("two_stage", "two_stage_filter_off"))
+# The columns NAVSIM's filter may set to 1 (EC is not filtered; the score follows them).
+FILTERED = (
+  "no_at_fault_collisions",
+  "drivable_area_compliance",
+  "driving_direction_compliance",
+  "traffic_light_compliance",
+  "ego_progress",
+  "time_to_collision_within_bound",
+  "lane_keeping",
+  "history_comfort",
+  "score",
 )
 SETS = (
   "human",
@@ -104,7 +127,7 @@ def trajectory_sets(scene, seed: int) -> dict:
   return {k: np.asarray(v, dtype=np.float64) for k, v in out.items()}
 
 
-def write_sets(world: Path, split: str, out: Path, seed: int) -> int:
+def write_sets(world: Path, split: str, out: Path, seed: int, names=SETS) -> int:
   """Writes out/<set>.json ({token: poses}) for every token of a split; returns the count."""
   from drivefuture_jax.data.paths import NavsimPaths
   from drivefuture_jax.data.splits import resolve_split
@@ -112,10 +135,11 @@ def write_sets(world: Path, split: str, out: Path, seed: int) -> int:
   paths = NavsimPaths(openscene_data_root=world / "openscene", nuplan_maps_root=world / "maps")
   resolved = resolve_split(world / "openscene" / "splits" / f"{split}.yaml", paths)
   loader = resolved.scene_loader(paths, sensors=False)
-  sets = {name: {} for name in SETS}
+  sets = {name: {} for name in names}
   for token in loader.tokens:
     for name, poses in trajectory_sets(loader.get_scene(token), seed).items():
-      sets[name][token] = poses.tolist()
+      if name in sets:
+        sets[name][token] = poses.tolist()
   out.mkdir(parents=True, exist_ok=True)
   for name, preds in sets.items():
     (out / f"{name}.json").write_text(json.dumps(preds))
@@ -495,24 +519,39 @@ def _progress_gap(official_npz: Path, ours: dict) -> tuple[int, int, float]:
 def run(args) -> int:
   """Generates worlds, runs both halves, prints the agreement table."""
   from drivefuture_jax.data.synthetic.generator import generate
+  from drivefuture_jax.data.synthetic.scenarios import parse_scenarios
   from drivefuture_jax.metrics.pdm.split_scoring import COLUMNS
 
   out = Path(args.out).resolve()
   out.mkdir(parents=True, exist_ok=True)
   configs = [c for c in CONFIGS if not args.configs or c[0] in args.configs.split(",")]
+  set_names = tuple(s for s in SETS if not args.sets or s in args.sets.split(","))
   totals = {c[0]: {} for c in configs}
   gaps = {c[0]: [0, 0, 0.0] for c in configs}
   timings = {c[0]: [] for c in configs}
+  changes = {}  # (filter pair, side) -> {column: [tokens changed, (token, set) pairs changed]}
   for seed in [int(s) for s in args.seeds.split(",")]:
     world = out / f"world_{seed}"
     if not (world / "openscene").is_dir():
-      generate(world, num_logs=args.logs, seed=seed, image_size=(64, 36), workers=1)
+      generate(
+        world,
+        num_logs=args.logs,
+        seed=seed,
+        image_size=(64, 36),
+        workers=1,
+        scenarios=parse_scenarios(args.scenarios),
+        num_test_logs=args.test_logs,
+        num_hard_logs=args.hard_logs,
+        frames_per_log=args.frames_per_log,
+        groups_per_log=args.two_stage_groups,
+        pairs_per_group=args.two_stage_pairs,
+      )
     for name, version, split, human_filter, traffic in configs:
       work = out / f"seed{seed}_{name}"
       sets = out / f"seed{seed}_sets_{split}"
       if not sets.is_dir():
-        count = write_sets(world, split, sets, seed)
-        print(f"seed {seed} {split}: {count} tokens x {len(SETS)} sets")
+        count = write_sets(world, split, sets, seed, set_names)
+        print(f"seed {seed} {split}: {count} tokens x {len(set_names)} sets")
       work.mkdir(parents=True, exist_ok=True)
       env = dict(os.environ)
       env.update(
@@ -572,8 +611,68 @@ def run(args) -> int:
       gaps[name][2] = max(gaps[name][2], worst)
       if args.keep_fixtures:
         _keep_fixture(Path(args.keep_fixtures), world, sets, work, seed, name, split)
+    names = {c[0] for c in configs}
+    for on, off in FILTER_PAIRS:
+      if on not in names or off not in names:
+        continue
+      sides = (("NAVSIM", "official_{name}_{set}.csv"), ("ours", "ours_{set}/scores.csv"))
+      for side, pattern in sides:
+        counts = filter_changes(
+          out / f"seed{seed}_{on}", out / f"seed{seed}_{off}", on, off, pattern
+        )
+        bucket = changes.setdefault((on, off, side), {c: [0, 0] for c in FILTERED})
+        for c, (tokens, pairs) in counts.items():
+          bucket[c][0] += tokens
+          bucket[c][1] += pairs
   print(report(totals, gaps, timings))
+  if changes:
+    print()
+    print(filter_report(changes))
   return 0
+
+
+def filter_changes(work_on: Path, work_off: Path, on: str, off: str, pattern: str) -> dict:
+  """{column: (tokens, (token, set) pairs)} whose value differs between filter on and off.
+
+  Args:
+    work_on: the work folder of the filter-on configuration.
+    work_off: that of the filter-off configuration.
+    on: its name.
+    off: the filter-off configuration's name.
+    pattern: where a set's CSV is ("official_{name}_{set}.csv" or "ours_{set}/scores.csv").
+  """
+  out = {c: [set(), 0] for c in FILTERED}
+  for set_name in SETS:
+    a = work_on / pattern.format(name=on, set=set_name)
+    b = work_off / pattern.format(name=off, set=set_name)
+    if not (a.exists() and b.exists()):
+      continue
+    rows_on, rows_off = _read_csv(a), _read_csv(b)
+    for token in sorted(set(rows_on) & set(rows_off)):
+      for c in FILTERED:
+        if c not in rows_on[token]:
+          continue
+        x, y = _value(rows_on[token][c]), _value(rows_off[token].get(c))
+        if not _equal(c, x, y):
+          out[c][0].add(token)
+          out[c][1] += 1
+  return {c: (len(tokens), pairs) for c, (tokens, pairs) in out.items()}
+
+
+def filter_report(changes: dict) -> str:
+  """Markdown table: per filtered column, tokens and (token, set) pairs the filter changed."""
+  keys = list(changes)
+  head = " | ".join(f"{on} vs {off}, {side}: tokens / pairs" for on, off, side in keys)
+  lines = [
+    "Human filter: values that differ between filter on and off",
+    "",
+    f"| column | {head} |",
+    "|---|" + "---|" * len(keys),
+  ]
+  for c in FILTERED:
+    cells = " | ".join(f"{changes[k][c][0]} / {changes[k][c][1]}" for k in keys)
+    lines.append(f"| {c} | {cells} |")
+  return "\n".join(lines)
 
 
 def report(totals, gaps, timings) -> str:
@@ -621,15 +720,49 @@ def _mean(values) -> float:
 def _keep_fixture(
   dest: Path, world: Path, sets: Path, work: Path, seed: int, name: str, split: str
 ):
-  """Copies a world (no sensor blobs), its sets and the official CSVs for the CI fixture test."""
+  """Copies a world, its sets and the official CSVs for the CI fixture test.
+
+  Of the world it keeps what the compared splits read: their split files, the logs they name,
+  the stage-2 scene pickles, the scenario labels and the maps of the locations those logs are
+  in; no sensor blobs, no train logs.
+  """
+  import pickle
+
+  import yaml
+
   target = dest / f"world_{seed}"
-  if not target.exists():
-    shutil.copytree(world / "maps", target / "maps")
+  src_root, dst_root = world / "openscene", target / "openscene"
+  for folder in ("splits", "splits/scene_filter"):
+    (dst_root / folder).mkdir(parents=True, exist_ok=True)
+  for f in (f"splits/{split}.yaml", f"splits/scene_filter/{split}.yaml", "scenario_labels.json"):
+    if (src_root / f).exists():
+      shutil.copy(src_root / f, dst_root / f)
+  split_file = yaml.safe_load((src_root / "splits" / f"{split}.yaml").read_text())
+  data_split = split_file["data_split"]
+  scene_filter = yaml.safe_load(
+    (src_root / "splits" / "scene_filter" / f"{split}.yaml").read_text()
+  )
+  locations = set()
+  for log in scene_filter["log_names"]:
+    path = Path("navsim_logs") / data_split / f"{log}.pkl"
+    (dst_root / path).parent.mkdir(parents=True, exist_ok=True)
+    shutil.copy(src_root / path, dst_root / path)
+    locations.add(pickle.loads((src_root / path).read_bytes())[0]["map_location"])
+  two_stage = src_root / (split_file.get("two_stage_folder") or split)
+  if two_stage.is_dir():
+    for f in ("synthetic_scenes_attributes.csv",):
+      (dst_root / two_stage.name).mkdir(parents=True, exist_ok=True)
+      shutil.copy(two_stage / f, dst_root / two_stage.name / f)
     shutil.copytree(
-      world / "openscene",
-      target / "openscene",
-      ignore=shutil.ignore_patterns("sensor_blobs", "*.jpg", "*.pcd"),
+      two_stage / "synthetic_scene_pickles",
+      dst_root / two_stage.name / "synthetic_scene_pickles",
+      dirs_exist_ok=True,
     )
+  (target / "maps").mkdir(parents=True, exist_ok=True)
+  shutil.copy(world / "maps" / "nuplan-maps-v1.0.json", target / "maps" / "nuplan-maps-v1.0.json")
+  for location in sorted(locations):
+    if not (target / "maps" / location).exists():
+      shutil.copytree(world / "maps" / location, target / "maps" / location)
   if not (target / sets.name).exists():
     shutil.copytree(sets, target / sets.name)
   official_dir = target / f"official_{name}"
@@ -663,7 +796,19 @@ def main(argv=None) -> int:
   r.add_argument("--navsim-pythonpath", default="", help="extra PYTHONPATH for NAVSIM's side")
   r.add_argument("--out", required=True)
   r.add_argument("--seeds", default="0")
-  r.add_argument("--logs", type=int, default=8, help="logs per world")
+  r.add_argument("--logs", type=int, default=8, help="train + test logs per world")
+  r.add_argument("--test-logs", type=int, default=None, help="test logs of --logs (a quarter)")
+  r.add_argument("--hard-logs", type=int, default=None, help="two-stage logs (logs // 4)")
+  r.add_argument("--frames-per-log", type=int, default=40)
+  r.add_argument("--two-stage-groups", type=int, default=3, help="stage-1 scenes per hard log")
+  r.add_argument("--two-stage-pairs", type=int, default=3, help="stage-2 pairs per stage-1 scene")
+  r.add_argument(
+    "--scenarios",
+    default="",
+    help="scenario families of the worlds (the generator's --scenarios, e.g. "
+    "human_violations,all); default: the plain world",
+  )
+  r.add_argument("--sets", default="", help="comma-separated subset of " + ",".join(SETS))
   r.add_argument(
     "--configs", default="", help="comma-separated subset of " + ",".join(c[0] for c in CONFIGS)
   )
