@@ -28,6 +28,16 @@ tests/metrics/pdm/test_navsim_fixtures.py holds our scorer to them without NAVSI
 
 Equal means: every sub-score equal (within 1e-6 for EP, scores and EC), NaN equal to NaN.
 
+`official` builds each scene's metric cache with a processor of its own. NAVSIM's caching script
+runs one `MetricCacheProcessor` over all the scenes a worker gets (whole logs, then their stage-2
+scenes), and its PDM-Closed planner keeps one `PDMObservation` whose collided objects are never
+reset: a red light the ego stood within in one scene (`red_light_<connector id>`, the same token
+in every scene of that map) or a track it overlapped is ignored as a lead in every later scene of
+that worker, so PDM-Closed drives through that red light there. Which scenes that reaches depends
+on NAVSIM's worker count; ours builds every scene as NAVSIM builds a worker's first, and so does
+`official` (in a world whose human runs red lights, one processor for the whole split changed
+PDM-Closed's trajectory on 3 of 48 two-stage scenes, the sub-scores on none).
+
 Imports sit inside the functions on purpose: each half runs in an environment that lacks the
 other half's packages (NAVSIM pins numpy 1.x; ours needs jax).
 """
@@ -257,7 +267,10 @@ def official(args) -> int:
       scene_filter=scene_filter,
       sensor_config=SensorConfig.build_no_sensors(),
     )
-    processor = MetricCacheProcessor(cache_path=str(cache_dir), force_feature_computation=True)
+
+    def new_processor():
+      return MetricCacheProcessor(cache_path=str(cache_dir), force_feature_computation=True)
+
     synthetic = {}
   else:
     two_stage = split_file.get("two_stage_folder") or args.split
@@ -269,9 +282,12 @@ def official(args) -> int:
       scene_filter=scene_filter,
       sensor_config=SensorConfig.build_no_sensors(),
     )
-    processor = MetricCacheProcessor(
-      cache_path=str(cache_dir), force_feature_computation=True, proposal_sampling=sampling
-    )
+
+    def new_processor():
+      return MetricCacheProcessor(
+        cache_path=str(cache_dir), force_feature_computation=True, proposal_sampling=sampling
+      )
+
     synthetic = loader.synthetic_scenes if scene_filter.include_synthetic_scenes else {}
 
   caches, failures, pdm_closed = {}, {}, {}
@@ -300,6 +316,9 @@ def official(args) -> int:
           sensor_config=SensorConfig.build_no_sensors(),
         )
       scenario = NavSimScenario(scene, map_root=maps, map_version="nuplan-maps-v1.0")
+      # A processor per scene: NAVSIM's PDM-Closed never resets its observation's collided
+      # objects, so one processor carries them from scene to scene (see the module docstring).
+      processor = new_processor()
       entry = processor.compute_metric_cache(scenario) if args.version == "v1" else None
       if entry is None:
         entry = processor.compute_and_save_metric_cache(scenario)
