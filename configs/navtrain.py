@@ -96,6 +96,9 @@ def get_config() -> ml_collections.ConfigDict:
   # the pooled future BEV tokens: Table 4's MSE row, with model.use_interact=False)
   t.future_supervision = "implicit"
   t.lambda_future = 1.0  # weight of the MSE term
+  # (timestep, noise) draws per scene in the planning loss (ours; the paper's is 1): the scene is
+  # encoded once and the denoiser runs on K noisy copies, K times the DDPM samples per step
+  t.noise_samples = 1
   t.latent_align_beta = paper.LATENT_ALIGN_BETA  # per epoch (design choice 3)
   t.latent_align_e0 = paper.LATENT_ALIGN_E0  # fraction of the epochs
   t.epochs = paper.EPOCHS

@@ -180,6 +180,7 @@ def loss_config(config: ml_collections.ConfigDict) -> LossConfig:
     lambda_bev=t.lambda_bev,
     future_supervision=t.future_supervision,
     lambda_future=float(t.lambda_future),
+    noise_samples=int(t.noise_samples),
   )
 
 

@@ -40,6 +40,10 @@ class LossConfig:
   lambda_bev: float = paper.LAMBDA_BEV
   future_supervision: str = "implicit"
   lambda_future: float = 1.0
+  noise_samples: int = 1
+  """(timestep, noise) pairs drawn per scene for L_plan (ours; the paper draws one). The scene
+  is encoded once and its K noisy copies share Z_t and the planning condition, so the planner's
+  gradient averages K draws of the DDPM expectation for the cost of K denoiser passes."""
 
   def __post_init__(self):
     probs = (self.p_gt, self.p_kin, self.p_null)
@@ -50,6 +54,8 @@ class LossConfig:
         f"train.future_supervision must be one of {FUTURE_SUPERVISION}, got "
         f"{self.future_supervision!r}"
       )
+    if not isinstance(self.noise_samples, int) or self.noise_samples < 1:
+      raise ValueError(f"train.noise_samples must be an integer >= 1, got {self.noise_samples!r}")
     if self.lambda_future < 0:
       raise ValueError(f"train.lambda_future must be >= 0, got {self.lambda_future}")
 
@@ -188,7 +194,12 @@ def drivefuture_loss(
       z_cond = planning_condition(z_hat, z_tilde, batch.has_future, alpha)
 
   a0 = trajectory_to_action(batch.trajectory, model.traj_mean, model.traj_std)
-  t = jax.random.randint(k_t, (b,), 0, schedule.num_train_timesteps)
+  k = cfg.noise_samples
+  if k > 1:  # K noisy copies per scene, scene-major: rows (scene, draw)
+    a0, z_t, z_cond = (
+      None if x is None else jnp.repeat(x, k, axis=0) for x in (a0, z_t, z_cond)
+    )
+  t = jax.random.randint(k_t, (b * k,), 0, schedule.num_train_timesteps)
   eps = jax.random.normal(k_eps, a0.shape)
   a_s = schedule.q_sample(a0, t, eps)
   eps_hat = model.planner(a_s, t, z_t, z_cond)

@@ -98,3 +98,28 @@ def test_mse_supervision_trains_an_auxiliary_world_model():
 def test_implicit_supervision_has_no_regression_term():
   _, metrics, _ = _grad_fn([])([True, True, False])
   assert "future" not in metrics
+
+
+def test_noise_samples_are_the_loss_of_the_scenes_repeated():
+  """K draws per scene equal K copies of each scene with one draw each (same keys): the scene is
+  encoded once and its copies share Z_t and the planning condition."""
+  k = 3
+  config = tiny_config(["train.p_gt=1.0", "train.p_kin=0.0", "train.p_null=0.0"])
+  model = build.build_model(config)
+  batch = random_batch(config, 2)
+  repeated = jax.tree.map(lambda x: jnp.repeat(x, k, axis=0), batch)
+  cfg = build.loss_config(config)
+
+  def loss(b, noise_samples):
+    c = LossConfig(**{**cfg.__dict__, "noise_samples": noise_samples})
+    return drivefuture_loss(
+      model, b, jax.random.key(3), alpha=0.5, schedule=DDPMSchedule(), cfg=c
+    )[1]
+
+  got, want = loss(batch, k), loss(repeated, 1)
+  for name in ("plan", "bev", "loss"):
+    np.testing.assert_allclose(float(got[name]), float(want[name]), rtol=1e-5, err_msg=name)
+  # and the draws differ: one draw per scene is another estimate of the same expectation
+  assert float(loss(batch, 1)["plan"]) != pytest.approx(float(got["plan"]), rel=1e-3)
+  with pytest.raises(ValueError, match="train.noise_samples"):
+    LossConfig(noise_samples=0)
