@@ -75,3 +75,27 @@ def test_inference_timesteps():
   )
   with pytest.raises(ValueError):
     s.inference_timesteps(0)
+
+
+@pytest.mark.parametrize("method", ["ddpm", "ddim"])
+def test_reverse_steps_sample_the_data_distribution_under_the_exact_noise(method):
+  """With the exact eps of Gaussian data, E[eps | a_s] = sqrt(1 - ab)(a_s - sqrt(ab) mu) /
+  (ab s^2 + 1 - ab), both the ancestral DDPM and the deterministic DDIM reverse processes end at
+  N(mu, s^2): a gap between them with a learned eps is the model's error (an ODE carries it
+  along; ancestral noise contracts it), not the steppers'. (Data narrower than the last step's
+  noise, about 0.025 here, come out narrower: the last step returns E[a_0 | a_s], not a draw.)"""
+  sched = DDPMSchedule(clip_sample=False)
+  mu = jnp.asarray([1.5, -0.5, 0.0, 0.8])
+  sd = jnp.asarray([0.3, 1.0, 0.6, 0.4])
+  n = 20_000
+  timesteps = sched.inference_timesteps(100)
+  key = jax.random.key(7)
+  a = jax.random.normal(key, (n, 4))
+  for i, (t, t_prev) in enumerate(zip(timesteps[:-1], timesteps[1:], strict=True)):
+    ab = sched.alpha_bar(t)
+    eps = jnp.sqrt(1 - ab) * (a - jnp.sqrt(ab) * mu) / (ab * sd**2 + 1 - ab)
+    noise = jax.random.normal(jax.random.fold_in(key, i), a.shape)
+    step = sched.ddpm_step if method == "ddpm" else sched.ddim_step
+    a = step(a, eps, jnp.asarray(t), jnp.asarray(t_prev), noise)
+  np.testing.assert_allclose(a.mean(0), mu, atol=0.02)
+  np.testing.assert_allclose(a.std(0), sd, rtol=0.05, atol=2e-3)
