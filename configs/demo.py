@@ -42,10 +42,17 @@ def get_config(variant: str | None = None) -> ml_collections.ConfigDict:
   m.dit_heads = 4
   c.sampler.num_proposals = 16
   c.sampler.num_steps = 100
-  c.train.epochs = 60
+  # Measured (README "What the demo measures"): one (timestep, noise) draw per scene left the
+  # planner under-trained at any length we could afford; 16 draws, lr 1e-3 with warm-up and
+  # cosine decay, and 20 epochs of a 32-log world (1,620 steps) beat constant velocity by 20-26
+  # EPDMS points on both perception paths, where 8 logs overfit and 10 epochs fall short.
+  c.train.epochs = 20
   c.train.batch_size = 8  # per device
   c.train.grad_accum = 1
-  c.train.learning_rate = 3e-4
+  c.train.noise_samples = 16
+  c.train.learning_rate = 1e-3
+  c.train.warmup_steps = 100
+  c.train.cosine_decay = True
   c.train.ema_decay = (
     0.995  # diffusion samples from EMA weights are much smoother after short training
   )
@@ -87,6 +94,8 @@ def _tiny(c: ml_collections.ConfigDict) -> None:
   c.sampler.num_proposals = 6
   c.sampler.num_steps = 10
   c.train.batch_size = 2
+  c.train.noise_samples = 2
+  c.train.warmup_steps = 0  # tests train a few steps
   c.train.log_every = 1
 
 

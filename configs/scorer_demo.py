@@ -3,7 +3,7 @@
 configs/demo.py (the demo planner's data settings and feature cache) with the `scorer` section of
 configs/scorer_navtrain.py shrunk: a tiny CNN, width 64, 2 decoder layers, 128 vocabulary
 entries for training and 64 at inference (k-means needs at least as many human trajectories:
-the README demo's world, 8 logs, has 162 training scenes), batch 8, 10 epochs.
+the README demo's world, 32 logs, has 648 training scenes), batch 8, 10 epochs.
 """
 
 import importlib.util

@@ -1,6 +1,6 @@
 """The end-to-end demo on the synthetic world: generate, train, evaluate, report.
 
-  python -m drivefuture_jax.runs.demo --out runs/demo [--logs 8] [--epochs 60] [--scorer]
+  python -m drivefuture_jax.runs.demo --out runs/demo [--logs 32] [--epochs 20] [--scorer]
 
 Steps (each skipped when its output exists, so a rerun continues):
   1. a synthetic world in NAVSIM's formats under OUT/world (logs, sensor blobs, maps, splits);
@@ -10,7 +10,8 @@ Steps (each skipped when its output exists, so a rerun continues):
      perception for analysis) -> OUT/train_bev_raster;
   3. evaluation on synthetic_test: each model with PFG and with PFG off, and the
      constant-velocity, kinematic and human baselines -> OUT/eval/<name>; each model with PFG on
-     its training split too -> OUT/eval_train/<name>;
+     training scenes too: as many training logs as the test split has, evenly spaced
+     (OUT/world/splits/synthetic_train_sample.yaml) -> OUT/eval_train/<name>;
   4. OUT/report.md with the score tables (EPDMS with 95 % intervals, sub-scores, the proposals'
      endpoint spread against the human one), the training curves, the guidance schedule and BEV
      plots.
@@ -32,10 +33,12 @@ import pathlib
 import time
 
 import numpy as np
+import yaml
 from matplotlib.figure import Figure
 
 from drivefuture_jax import viz
 from drivefuture_jax.data.paths import NavsimPaths
+from drivefuture_jax.data.splits import resolve_split
 from drivefuture_jax.data.synthetic import generate
 from drivefuture_jax.metrics.intervals import bootstrap_interval, paired_difference
 from drivefuture_jax.metrics.pdm.split_scoring import unit_scores
@@ -84,6 +87,37 @@ PERCEPTIONS = ("camera", "bev_raster")
 """The demo trains both: the paper's camera model and the privileged-perception one."""
 
 
+def training_sample_split(world: pathlib.Path) -> pathlib.Path:
+  """A split file of training scenes as many as the test split's: every k-th log of
+  synthetic_train, as many logs as synthetic_test has (the training scenes' score then costs what
+  the test scenes' does), with synthetic_train's filter. Written to
+  `world/splits/synthetic_train_sample.yaml`; returns its path."""
+  paths = NavsimPaths.of_world(world)
+  train = resolve_split("synthetic_train", paths)
+  logs = sorted(p.stem for p in paths.navsim_logs(train.data_split).glob("*.pkl"))
+  wanted = len(list(paths.navsim_logs("synthetic_test").glob("*.pkl")))
+  if not logs or not wanted:
+    raise ValueError(
+      f"{world} has no synthetic_train or synthetic_test logs: generate the world again "
+      "(delete it; the demo writes a new one)"
+    )
+  f = train.scene_filter
+  fields = {
+    "name": "synthetic_train_sample",
+    "data_split": train.data_split,
+    "scene_filter": {
+      "num_history_frames": f.num_history_frames,
+      "num_future_frames": f.num_future_frames,
+      "frame_interval": f.frame_interval,
+      "has_route": f.has_route,
+      "log_names": logs[:: max(1, len(logs) // wanted)][:wanted],
+    },
+  }
+  path = world / "splits" / "synthetic_train_sample.yaml"
+  path.write_text(yaml.safe_dump(fields, sort_keys=False))
+  return path
+
+
 def demo_runs(workdirs: dict[str, pathlib.Path]) -> dict[str, dict]:
   """Report name -> how it is evaluated: each trained model with PFG and with it off, then the
   baselines on the same tokens."""
@@ -128,6 +162,7 @@ def run_demo(
     )
     train(config, workdirs[perception])
   runs = demo_runs(workdirs)
+  train_sample = training_sample_split(world)
   summaries, train_summaries = {}, {}
   for i, (name, run) in enumerate(runs.items()):
     _log(f"3/4 evaluating {name} on synthetic_test ({i + 1}/{len(runs)})")
@@ -137,10 +172,10 @@ def run_demo(
       kw = dict(workdir=run["workdir"], num_plots=3 if run["config"] is None else 0)
       summaries[name] = evaluate_planner(cfg, "synthetic_test", out / "eval" / _slug(name), **kw)
       if run["config"] is None:  # the training scenes beside the test scenes
-        _log(f"3/4 evaluating {name} on its training split synthetic_train")
+        _log(f"3/4 evaluating {name} on training scenes ({train_sample.name})")
         train_summaries[name] = evaluate_planner(
           cfg,
-          "synthetic_train",
+          train_sample,
           out / "eval_train" / _slug(name),
           workdir=run["workdir"],
           num_plots=0,
@@ -297,7 +332,8 @@ def write_report(
   if train_summaries:
     lines += [
       "",
-      "On the training scenes (`synthetic_train`): a planner that does no better here than on "
+      "On training scenes (`synthetic_train_sample`: as many logs of synthetic_train as the "
+      "test split has, evenly spaced): a planner that does no better here than on "
       "the test scenes is under-trained, not over-fitted.",
       "",
       *score_table(train_summaries),
@@ -330,8 +366,8 @@ def main(argv=None) -> int:
     formatter_class=argparse.RawDescriptionHelpFormatter,
   )
   ap.add_argument("--out", type=pathlib.Path, default=pathlib.Path("runs/demo"))
-  ap.add_argument("--logs", type=int, default=8, help="train + test logs of the world")
-  ap.add_argument("--epochs", type=int, default=60)
+  ap.add_argument("--logs", type=int, default=32, help="train + test logs of the world")
+  ap.add_argument("--epochs", type=int, default=20)
   ap.add_argument("--seed", type=int, default=0)
   ap.add_argument(
     "--scorer",

@@ -14,8 +14,9 @@ def learning_rate_schedule(
 ) -> optax.Schedule:
   """Constant (the paper), or linear warmup then cosine decay to zero, over optimizer updates."""
   if cosine_decay:
+    warmup = max(warmup_steps, 1)  # optax decays over total - warmup > 0 steps
     return optax.warmup_cosine_decay_schedule(
-      0.0, learning_rate, max(warmup_steps, 1), max(total_steps, warmup_steps + 1)
+      0.0, learning_rate, warmup, max(total_steps, warmup + 1)
     )
   if warmup_steps > 0:
     return optax.join_schedules(

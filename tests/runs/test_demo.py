@@ -5,7 +5,18 @@ import json
 import numpy as np
 
 from drivefuture_jax.metrics.intervals import bootstrap_interval, paired_difference
-from drivefuture_jax.runs.demo import COLUMNS, SCORER_ARMS, demo_runs, scorer_table, write_report
+import pytest
+
+from drivefuture_jax.data.paths import NavsimPaths
+from drivefuture_jax.data.splits import resolve_split
+from drivefuture_jax.runs.demo import (
+  COLUMNS,
+  SCORER_ARMS,
+  demo_runs,
+  scorer_table,
+  training_sample_split,
+  write_report,
+)
 from tests.conftest import tiny_config
 
 
@@ -50,7 +61,7 @@ def test_report_tables_intervals_spread_and_figures(tmp_path):
   assert "| constant velocity | 9/10 | 50.0 [50.0, 50.0] |" in text
   assert "human endpoints spread 8.00 m" in text
   train_interval = bootstrap_interval(planner_scores[None, :5] + 0.05).format()
-  assert "On the training scenes" in text and f"| 5/10 | {train_interval} |" in text
+  assert "On training scenes (`synthetic_train_sample`" in text and f"| 5/10 | {train_interval} |" in text
   assert (tmp_path / "figures" / "training.png").stat().st_size > 0
   assert (tmp_path / "figures" / "guidance_schedule.png").stat().st_size > 0
   scores = json.loads((tmp_path / "scores.json").read_text())
@@ -70,6 +81,29 @@ def test_demo_runs_train_both_perceptions_and_the_baselines(tmp_path):
   ]
   assert runs["DriveFuture (bev_raster), PFG off"]["workdir"] == tmp_path / "b"
   assert runs["human"] == {"baseline": "human"}
+
+
+def test_training_sample_takes_as_many_training_logs_as_the_test_split_evenly(tmp_path):
+  logs = tmp_path / "openscene" / "navsim_logs"
+  names = {"synthetic_train": [f"log_{i:02d}" for i in range(24)], "synthetic_test": ["t0", "t1"]}
+  for split, stems in names.items():
+    (logs / split).mkdir(parents=True)
+    for stem in stems:
+      (logs / split / f"{stem}.pkl").write_bytes(b"")
+  (tmp_path / "splits").mkdir()
+  path = training_sample_split(tmp_path)
+  split = resolve_split(path, NavsimPaths.of_world(tmp_path))
+  assert split.name == "synthetic_train_sample" and split.data_split == "synthetic_train"
+  assert split.scene_filter.log_names == ("log_00", "log_12")
+  train = resolve_split("synthetic_train", NavsimPaths.of_world(tmp_path)).scene_filter
+  assert (split.scene_filter.num_history_frames, split.scene_filter.frame_interval) == (
+    train.num_history_frames,
+    train.frame_interval,
+  )
+  for stem in names["synthetic_test"]:
+    (logs / "synthetic_test" / f"{stem}.pkl").unlink()
+  with pytest.raises(ValueError, match="generate the world again"):
+    training_sample_split(tmp_path)
 
 
 def _one_stage(folder, scores):

@@ -33,6 +33,13 @@ def test_warmup_then_cosine_reaches_zero_at_the_end():
   )
   assert float(schedule(0)) == 0.0 and float(schedule(10)) == pytest.approx(1.0)
   assert float(schedule(60)) == pytest.approx(0.5, abs=1e-6) and float(schedule(110)) < 1e-6
+  # runs shorter than a warm-up, or of one update, still get a schedule
+  for warmup, total in ((0, 1), (10, 5), (1, 1)):
+    _, short = make_optimizer(
+      OptimizerSettings(learning_rate=1.0, warmup_steps=warmup, cosine_decay=True),
+      total_updates=total,
+    )
+    assert all(0.0 <= float(short(i)) <= 1.0 for i in range(total + 2))
   _, constant = make_optimizer(OptimizerSettings(learning_rate=0.3))
   assert float(constant(0)) == float(constant(10_000)) == pytest.approx(0.3)
 
