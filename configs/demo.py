@@ -42,9 +42,9 @@ def get_config(variant: str | None = None) -> ml_collections.ConfigDict:
   m.dit_heads = 4
   c.sampler.num_proposals = 16
   c.sampler.num_steps = 100
-  # Measured (README "What the demo measures"): one (timestep, noise) draw per scene left the
-  # planner under-trained at any length we could afford; 16 draws, lr 1e-3 with warm-up and
-  # cosine decay, and 20 epochs of a 32-log world (1,620 steps) beat constant velocity by 20-26
+  # Measured (docs/design.md, choice 12): one (timestep, noise) draw per scene left the planner
+  # under-trained at any length we could afford; 16 draws, lr 1e-3 with warm-up and cosine
+  # decay, and 20 epochs of the demo's 32-log world (1,620 steps) beat constant velocity by 20-26
   # EPDMS points on both perception paths, where 8 logs overfit and 10 epochs fall short.
   c.train.epochs = 20
   c.train.batch_size = 8  # per device

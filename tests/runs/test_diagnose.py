@@ -213,7 +213,11 @@ def test_cli_writes_its_files(tiny_world, tmp_path, monkeypatch, config, fresh, 
   assert len(result["eps"]["kin"]["per_step"]) == config.sampler.num_steps
   assert set(result["condition_losses"]) == set(diagnose.CONDITIONS)
   assert result["condition_losses"]["teacher"]["mean"] > 0
-  assert result["alpha"]["alpha_at_checkpoint"] > 0.99
+  # step 1 of 4 per epoch: LatentAlign's alpha(e) = 1 - sigmoid(beta (e - e0 E)) at e = 0.25
+  t = config.train
+  e0 = t.latent_align_e0 * t.epochs
+  expected = 1.0 - 1.0 / (1.0 + np.exp(-t.latent_align_beta * (0.25 - e0)))
+  assert result["alpha"]["alpha_at_checkpoint"] == pytest.approx(expected, rel=1e-4)
   assert set(result["guidance_scales"]) == {"x0", "x1"}
   for row in result["guidance_scales"].values():
     assert 0 <= row["selected"] <= 1 and row["best"] >= row["selected"] - 1e-9
