@@ -66,18 +66,6 @@ CONFIGS = (
 )
 # (filter on, filter off): the pairs whose difference is the human filter's doing.
 FILTER_PAIRS = (("v2_filter_on", "v2_filter_off"), ("two_stage", "two_stage_filter_off"))
-# The columns NAVSIM's filter may set to 1 (EC is not filtered; the score follows them).
-FILTERED = (
-  "no_at_fault_collisions",
-  "drivable_area_compliance",
-  "driving_direction_compliance",
-  "traffic_light_compliance",
-  "ego_progress",
-  "time_to_collision_within_bound",
-  "lane_keeping",
-  "history_comfort",
-  "score",
-)
 SETS = (
   "human",
   "constant_velocity",
@@ -639,7 +627,7 @@ def run(args) -> int:
         counts = filter_changes(
           out / f"seed{seed}_{on}", out / f"seed{seed}_{off}", on, off, pattern
         )
-        bucket = changes.setdefault((on, off, side), {c: [0, 0] for c in FILTERED})
+        bucket = changes.setdefault((on, off, side), {c: [0, 0] for c in _filtered_columns()})
         for c, (tokens, pairs) in counts.items():
           bucket[c][0] += tokens
           bucket[c][1] += pairs
@@ -648,6 +636,13 @@ def run(args) -> int:
     print()
     print(filter_report(changes))
   return 0
+
+
+def _filtered_columns() -> tuple[str, ...]:
+  """The columns NAVSIM's filter may set to 1 (EC is not filtered), and the score that follows."""
+  from drivefuture_jax.metrics.pdm.scorer import FILTERED_COLUMNS
+
+  return (*FILTERED_COLUMNS, "score")
 
 
 def filter_changes(work_on: Path, work_off: Path, on: str, off: str, pattern: str) -> dict:
@@ -660,7 +655,8 @@ def filter_changes(work_on: Path, work_off: Path, on: str, off: str, pattern: st
     off: the filter-off configuration's name.
     pattern: where a set's CSV is ("official_{name}_{set}.csv" or "ours_{set}/scores.csv").
   """
-  out = {c: [set(), 0] for c in FILTERED}
+  columns = _filtered_columns()
+  out = {c: [set(), 0] for c in columns}
   for set_name in SETS:
     a = work_on / pattern.format(name=on, set=set_name)
     b = work_off / pattern.format(name=off, set=set_name)
@@ -668,7 +664,7 @@ def filter_changes(work_on: Path, work_off: Path, on: str, off: str, pattern: st
       continue
     rows_on, rows_off = _read_csv(a), _read_csv(b)
     for token in sorted(set(rows_on) & set(rows_off)):
-      for c in FILTERED:
+      for c in columns:
         if c not in rows_on[token]:
           continue
         x, y = _value(rows_on[token][c]), _value(rows_off[token].get(c))
@@ -688,7 +684,7 @@ def filter_report(changes: dict) -> str:
     f"| column | {head} |",
     "|---|" + "---|" * len(keys),
   ]
-  for c in FILTERED:
+  for c in _filtered_columns():
     cells = " | ".join(f"{changes[k][c][0]} / {changes[k][c][1]}" for k in keys)
     lines.append(f"| {c} | {cells} |")
   return "\n".join(lines)
